@@ -1,0 +1,1 @@
+"""File formats: PFM, MVSNet cam files and pair lists, PLY helpers."""
