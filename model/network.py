@@ -1,0 +1,97 @@
+"""DH-RMVSNet: DRENet features, homography warping, cost aggregation, HU-LSTM (paper §4).
+
+Both entry points share ``step`` (one depth hypothesis):
+- ``forward`` (training) returns all D logits (B, D, H, W) for the cross-entropy loss;
+- ``model.inference.estimate_depth`` streams through depth keeping only recurrent state and a
+  running arg-max, so its memory does not grow with D.
+
+Shapes: images (B, V, 3, H, W) with view 0 the reference; K (B, V, 3, 3); cam_from_world
+(B, V, 4, 4); depth_hypotheses (B, D) ascending. H and W must be multiples of 4.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from model.config import ModelConfig
+from model.cost import GatedCost, VarianceCost, ViewGate
+from model.drenet import DRENet
+from model.hu_lstm import HULSTM, LSTMState
+from model.warping import HomographyWarper
+
+SIZE_MULTIPLE = 4
+
+
+def check_inputs(images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor) -> None:
+    """Raise ValueError unless the shapes agree and H, W are multiples of 4."""
+    if images.ndim != 5 or images.shape[2] != 3:
+        raise ValueError(f"images must be (B, V, 3, H, W), got {tuple(images.shape)}")
+    B, V, _, H, W = images.shape
+    if V < 2:
+        raise ValueError(f"need a reference and at least one source view, got V={V}")
+    if tuple(K.shape) != (B, V, 3, 3) or tuple(cam_from_world.shape) != (B, V, 4, 4):
+        raise ValueError(f"for images {tuple(images.shape)} expected K {(B, V, 3, 3)} and "
+                         f"cam_from_world {(B, V, 4, 4)}, got {tuple(K.shape)} and "
+                         f"{tuple(cam_from_world.shape)}")
+    if H % SIZE_MULTIPLE or W % SIZE_MULTIPLE:
+        raise ValueError(f"image size {W}x{H} is not supported: width and height must be multiples "
+                         f"of {SIZE_MULTIPLE} (e.g. {W - W % SIZE_MULTIPLE}x{H - H % SIZE_MULTIPLE}); "
+                         "read the scene with a max size to resize and crop")
+
+
+def normalize_images(images: torch.Tensor) -> torch.Tensor:
+    """Per image and channel zero mean, unit variance: (B, V, 3, H, W) -> same (exposure invariant)."""
+    images = images.float()
+    mean = images.mean(dim=(-2, -1), keepdim=True)
+    std = images.std(dim=(-2, -1), keepdim=True)
+    return (images - mean) / (std + 1e-5)
+
+
+@dataclass
+class SweepContext:
+    """Per-batch state that does not change along depth: features and the warper."""
+
+    ref_features: torch.Tensor      # (B, C, H, W)
+    src_features: torch.Tensor      # (B, N, C, H, W)
+    warper: HomographyWarper
+
+
+class DHRMVSNet(nn.Module):
+    """The network. Parts are chosen by ``ModelConfig``; see module docstring for shapes."""
+
+    def __init__(self, config: ModelConfig):
+        super().__init__()
+        self.config = config
+        channels = config.feature.out_channels
+        self.features = DRENet(config.feature)
+        self.cost = GatedCost(ViewGate(channels)) if config.view_gate else VarianceCost()
+        self.regularizer = HULSTM(channels, config.regularizer)
+
+    def prepare(self, images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor
+                ) -> SweepContext:
+        """Extract features of all views once and precompute the warps."""
+        check_inputs(images, K, cam_from_world)
+        B, V, _, H, W = images.shape
+        feats = self.features(normalize_images(images).flatten(0, 1)).unflatten(0, (B, V))
+        warper = HomographyWarper(K, cam_from_world, H, W, dtype=torch.float32)
+        return SweepContext(feats[:, 0], feats[:, 1:], warper)
+
+    def step(self, context: SweepContext, depth: torch.Tensor,
+             states: list[LSTMState] | None = None) -> tuple[torch.Tensor, list[LSTMState]]:
+        """Logit (B, H, W) for the plane ``depth`` (B,) and the updated recurrent state."""
+        warped = context.warper(context.src_features, depth)
+        cost = -self.cost(context.ref_features, warped.to(context.ref_features.dtype))
+        return self.regularizer.step(cost, states)
+
+    def forward(self, images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor,
+                depth_hypotheses: torch.Tensor) -> torch.Tensor:
+        """Training path: logits (B, D, H, W) over the ascending ``depth_hypotheses`` (B, D)."""
+        context = self.prepare(images, K, cam_from_world)
+        states, logits = None, []
+        for i in range(depth_hypotheses.shape[1]):
+            logit, states = self.step(context, depth_hypotheses[:, i], states)
+            logits.append(logit)
+        return torch.stack(logits, dim=1)

@@ -1,0 +1,55 @@
+"""The streaming arg-max equals the full softmax, for ordinary and huge logits."""
+
+import pytest
+import torch
+
+from model.config import ModelConfig
+from model.hypotheses import DepthSampling
+from model.inference import estimate_depth
+from model.network import DHRMVSNet
+from model.streaming import StreamingArgmax
+
+
+@pytest.mark.parametrize("scale", [1.0, 30.0, 1e4])
+def test_streaming_matches_full_softmax(scale):
+    g = torch.Generator().manual_seed(0)
+    logits = torch.randn(2, 17, 5, 6, generator=g) * scale
+    values = torch.linspace(1.0, 9.0, 17).expand(2, 17).contiguous()
+    acc = StreamingArgmax()
+    for i in range(17):
+        acc.update(logits[:, i], values[:, i])
+    value, prob = acc.result()
+    full = torch.softmax(logits.double(), dim=1)
+    best = full.argmax(dim=1)
+    assert torch.equal(value, values[0][best])
+    assert torch.allclose(prob.double(), full.max(dim=1).values, rtol=1e-5, atol=1e-7)
+    assert torch.isfinite(prob).all()
+
+
+def test_streaming_per_pixel_values():
+    acc = StreamingArgmax()
+    logits = torch.tensor([[[0.0, 5.0]]]), torch.tensor([[[3.0, 1.0]]])
+    vals = torch.tensor([[[10.0, 20.0]]]), torch.tensor([[[30.0, 40.0]]])
+    for l, v in zip(logits, vals):
+        acc.update(l, v)
+    value, _ = acc.result()
+    assert value.tolist() == [[[30.0, 20.0]]]
+
+
+def test_estimate_depth_equals_argmax_of_training_logits():
+    torch.manual_seed(0)
+    net = DHRMVSNet(ModelConfig()).eval()
+    B, V, H, W = 2, 3, 16, 20
+    images = torch.rand(B, V, 3, H, W)
+    K = torch.tensor([[20.0, 0, 9.5], [0, 20.0, 7.5], [0, 0, 1]]).expand(B, V, 3, 3).clone()
+    T = torch.eye(4).expand(B, V, 4, 4).clone()
+    T[:, 1, 0, 3], T[:, 2, 1, 3] = 0.2, -0.15
+    sampling = DepthSampling(num_depths=12, spacing="inverse_depth")
+    hyp = sampling.hypotheses(torch.tensor([2.0, 3.0]), torch.tensor([8.0, 6.0]))
+    with torch.no_grad():
+        logits = net(images, K, T, hyp)
+    est = estimate_depth(net, images, K, T, hyp)
+    full = torch.softmax(logits, dim=1)
+    expected_depth = torch.gather(hyp[:, :, None, None].expand_as(logits), 1, full.argmax(1, keepdim=True))[:, 0]
+    assert torch.allclose(est.depth, expected_depth)
+    assert torch.allclose(est.prob, full.max(dim=1).values, atol=1e-5)
