@@ -86,10 +86,10 @@ def write_cam_file(path: str | os.PathLike, cam_from_world: np.ndarray, K: np.nd
     """Write a cam file with all four depth numbers (BlendedMVS style)."""
     interval = (depth_max - depth_min) / max(depth_num - 1, 1)
     rows = ["extrinsic"]
-    rows += [" ".join(f"{v:.10g}" for v in row) for row in np.asarray(cam_from_world)]
+    rows += [" ".join(f"{v:.17g}" for v in row) for row in np.asarray(cam_from_world)]
     rows += ["", "intrinsic"]
-    rows += [" ".join(f"{v:.10g}" for v in row) for row in np.asarray(K)]
-    rows += ["", f"{depth_min:.10g} {interval:.10g} {depth_num:d} {depth_max:.10g}", ""]
+    rows += [" ".join(f"{v:.17g}" for v in row) for row in np.asarray(K)]
+    rows += ["", f"{depth_min:.17g} {interval:.17g} {depth_num:d} {depth_max:.17g}", ""]
     Path(path).write_text("\n".join(rows))
 
 

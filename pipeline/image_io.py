@@ -1,0 +1,94 @@
+"""Reading a view's image and ground-truth depth at the size the network sees.
+
+Convention: arrays are row-major ``(H, W[, 3])`` with pixel (x, y) at ``[y, x]`` and integer
+pixel centres. ``View.transform`` (``pipeline/sizing.py``) is applied here: resize with
+``cv2.INTER_AREA`` when shrinking (linear when enlarging), then crop. Depth maps are resized by
+nearest neighbour on the same pixel-centre grid (source pixel ``floor((x + 0.5) / sx)``); 0 marks
+an invalid depth, and non-finite or negative values read as 0. EXIF orientation is ignored, as
+camera calibrations refer to the stored pixel grid.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+from PIL import Image
+
+from pipeline.io.pfm import read_pfm
+from pipeline.scene import ImageTransform, View
+
+_READ_FLAGS = cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION
+
+
+def image_size(path: str | os.PathLike) -> tuple[int, int]:
+    """(width, height) of an image file from its header (no decoding)."""
+    try:
+        with Image.open(path) as img:
+            return img.size
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"{path}: cannot read the image header ({exc})") from exc
+
+
+def _expected_source_size(view: View) -> tuple[int, int]:
+    return view.transform.source_size if view.transform is not None else (view.width, view.height)
+
+
+def _crop(array: np.ndarray, transform: ImageTransform) -> np.ndarray:
+    (ox, oy), (w, h) = transform.crop_origin, transform.size
+    return array[oy:oy + h, ox:ox + w]
+
+
+def read_image(view: View) -> np.ndarray:
+    """The view's image as (view.height, view.width, 3) uint8 RGB, transform applied."""
+    path = Path(view.image_path)
+    bgr = cv2.imread(str(path), _READ_FLAGS)
+    if bgr is None:
+        raise ValueError(f"{path}: cannot read image (missing, unreadable or not an image)")
+    expected = _expected_source_size(view)
+    if (bgr.shape[1], bgr.shape[0]) != expected:
+        raise ValueError(f"{path}: image is {bgr.shape[1]}x{bgr.shape[0]} px, the camera of view "
+                         f"{view.name} expects {expected[0]}x{expected[1]}")
+    t = view.transform
+    if t is not None and not t.is_identity:
+        if t.resized_size != t.source_size:
+            shrink = t.resized_size[0] * t.resized_size[1] < t.source_size[0] * t.source_size[1]
+            bgr = cv2.resize(bgr, t.resized_size,
+                             interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+        bgr = _crop(bgr, t)
+    return np.ascontiguousarray(bgr[..., ::-1])
+
+
+def read_depth_gt(view: View) -> np.ndarray | None:
+    """Ground-truth depth as (view.height, view.width) float32 (0 = invalid), or None if absent."""
+    if view.depth_gt_path is None:
+        return None
+    path = Path(view.depth_gt_path)
+    depth = read_pfm(path)
+    if depth.ndim != 2:
+        raise ValueError(f"{path}: ground-truth depth must have 1 channel, got shape {depth.shape}")
+    expected = _expected_source_size(view)
+    if (depth.shape[1], depth.shape[0]) != expected:
+        raise ValueError(f"{path}: depth map is {depth.shape[1]}x{depth.shape[0]}, view "
+                         f"{view.name} expects {expected[0]}x{expected[1]}")
+    depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0).astype(np.float32)
+    t = view.transform
+    if t is not None and not t.is_identity:
+        (w0, h0), (wr, hr) = t.source_size, t.resized_size
+        cols = np.minimum(np.floor((np.arange(wr) + 0.5) * (w0 / wr)).astype(np.int64), w0 - 1)
+        rows = np.minimum(np.floor((np.arange(hr) + 0.5) * (h0 / hr)).astype(np.int64), h0 - 1)
+        depth = _crop(depth[rows[:, None], cols[None, :]], t)
+    return np.ascontiguousarray(depth)
+
+
+def write_image(path: str | os.PathLike, rgb: np.ndarray, jpeg_quality: int = 95) -> None:
+    """Write (H, W, 3) uint8 RGB; the suffix picks the format. ValueError naming the file."""
+    rgb = np.asarray(rgb)
+    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+        raise ValueError(f"{path}: expected (H, W, 3) uint8 RGB, got {rgb.shape} {rgb.dtype}")
+    params = [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality] if Path(path).suffix.lower() in (
+        ".jpg", ".jpeg") else []
+    if not cv2.imwrite(str(path), np.ascontiguousarray(rgb[..., ::-1]), params):
+        raise ValueError(f"{path}: cannot write image")

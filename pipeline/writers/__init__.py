@@ -1,0 +1,1 @@
+"""Scene writers: export a ``pipeline.scene.Scene`` into other tools' layouts."""
