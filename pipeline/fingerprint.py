@@ -1,0 +1,111 @@
+"""Fingerprints: short, stable hashes of a run's inputs, so a rerun can tell what changed.
+
+Each is a 64-character sha256 hex digest of a canonical byte string that is identical across
+runs, processes and machines for equal inputs:
+
+- ``scene_fingerprint``: view names, image sizes, K, cam_from_world, depth ranges, neighbour
+  indices (ranked) and read transforms. Floats are written with 12 significant digits, so a
+  last-bit difference from reading the same cameras with another numpy/BLAS does not change
+  the hash, while any change a result could notice does. Image paths (moving the scene folder)
+  and pixel contents (too costly to hash) are not included; neither are neighbour scores,
+  which only rank the neighbours.
+- ``file_fingerprint``: sha256 of a file's bytes (a checkpoint).
+- ``config_fingerprint``: sha256 of a config section as canonical JSON (sorted keys, floats
+  by ``repr``, which round-trips exactly).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+from collections.abc import Mapping
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.scene import Scene
+
+_SIGNIFICANT_DIGITS = 12
+
+
+def _float_text(x: float) -> str:
+    x = float(x)
+    if math.isnan(x):
+        return "nan"
+    if math.isinf(x):
+        return "inf" if x > 0 else "-inf"
+    return f"{x + 0.0:.{_SIGNIFICANT_DIGITS - 1}e}"  # + 0.0 turns -0.0 into 0.0
+
+
+def _floats_text(values) -> str:
+    return ",".join(_float_text(v) for v in np.asarray(values, dtype=np.float64).reshape(-1))
+
+
+def scene_fingerprint(scene: Scene) -> str:
+    """sha256 hex of what the dense stages read from ``scene`` (see the module docstring)."""
+    h = hashlib.sha256()
+    h.update(f"d2hc-scene-v1;{len(scene.views)}\n".encode())
+    for view in scene.views:
+        t = view.transform
+        fields = [
+            view.name,
+            f"{view.width}x{view.height}",
+            _floats_text(view.K),
+            _floats_text(view.cam_from_world),
+            "none" if view.depth_min is None else _float_text(view.depth_min),
+            "none" if view.depth_max is None else _float_text(view.depth_max),
+            " ".join(str(j) for j, _ in view.neighbors),
+            "none" if t is None else f"{t.source_size}{t.resized_size}{t.crop_origin}{t.size}",
+        ]
+        h.update(("|".join(fields) + "\n").encode())
+    return h.hexdigest()
+
+
+def file_fingerprint(path: str | Path, block_bytes: int = 1 << 20) -> str:
+    """sha256 hex of the bytes of ``path``, read in blocks."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"fingerprint: no file at {path}")
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        while block := f.read(block_bytes):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _canonical(value, where: str):
+    """JSON-ready copy of a config value: mappings with str keys, lists, str, int, float, bool, None."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        value = {f.name: getattr(value, f.name) for f in dataclasses.fields(value)}
+    if isinstance(value, Mapping):
+        out = {}
+        for key, item in value.items():
+            if not isinstance(key, str):
+                raise TypeError(f"config fingerprint: key {key!r} at {where or 'top level'} "
+                                f"is not a string")
+            out[key] = _canonical(item, f"{where}.{key}" if where else key)
+        return out
+    if isinstance(value, (list, tuple)):
+        return [_canonical(item, f"{where}[{i}]") for i, item in enumerate(value)]
+    if isinstance(value, Path):
+        return str(value)
+    if isinstance(value, (bool, str, type(None))):
+        return value
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        x = float(value)
+        if not math.isfinite(x):
+            return _float_text(x)
+        return x + 0.0
+    raise TypeError(f"config fingerprint: value at {where or 'top level'} has type "
+                    f"{type(value).__name__}; expected dict, list, str, number, bool or None")
+
+
+def config_fingerprint(section) -> str:
+    """sha256 hex of a config section (dict or dataclass) as canonical JSON."""
+    text = json.dumps(_canonical(section, ""), sort_keys=True, separators=(",", ":"),
+                      ensure_ascii=True, allow_nan=False)
+    return hashlib.sha256(text.encode()).hexdigest()

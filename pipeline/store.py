@@ -1,0 +1,507 @@
+"""The run store: per-view arrays in zarr 3, done markers and failure records, input fingerprints.
+
+Layout of a run folder ``OUT``::
+
+    OUT/store.zarr/                 zarr 3 group (attributes: shape, resolved config, fingerprints)
+        depth, prob, ...            (V, H, W) arrays, one chunk per view; small per-view arrays
+    OUT/done/<stage>/<key>.json     a key's done marker, written after all of its data
+    OUT/failures/<stage>/<key>.json the error of a key whose last attempt failed
+
+Safety across processes: zarr writes are safe when each task writes whole, distinct chunks, so
+every per-view array is chunked one view per chunk, and every done marker and failure record
+is its own small file (no shared status chunk whose read-modify-write could lose updates).
+Files are written atomically (a temporary file renamed into place; zarr's local store does the
+same for chunks). The order is: remove the key's done marker, write all of its chunks, write
+the marker; a view whose chunks exist without a marker is redone. Chunks carry a crc32c
+checksum, so a chunk damaged after the fact (a crash that lost buffered writes, a bad disk)
+fails to read; ``is_done(..., verify=True)`` then drops the marker so the view is redone.
+Workers open the store from its path (``RunStore`` pickles as its path); only the driver
+creates the store, changes its attributes or calls ``restart_from``, with no worker running.
+Only local paths are supported.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import socket
+import time
+import traceback
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import zarr
+from zarr.codecs import Crc32cCodec, ZstdCodec
+
+STORE_FORMAT = 1
+_KEY = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
+
+
+@dataclass(frozen=True)
+class StageSpec:
+    """A pipeline stage as the store sees it."""
+
+    name: str
+    keyed_by: Literal["view", "tile", "run"]
+    """view: keys are view indices; tile: tile ids (``t_003_007``); run: one key for the whole run."""
+    inputs: tuple[str, ...]
+    """Fingerprints this stage depends on directly; it also depends on every earlier stage."""
+
+
+@dataclass(frozen=True)
+class ArraySpec:
+    """A per-view array: shape (V, H, W) when ``item_shape`` is None, else (V, *item_shape)."""
+
+    name: str
+    stage: str
+    dtype: str
+    item_shape: tuple[int, ...] | None
+    fill_value: float | int | bool
+
+
+STAGES = (
+    StageSpec("infer", "view", ("scene", "checkpoint", "config/infer")),
+    StageSpec("filter", "view", ("config/filter",)),
+    StageSpec("tile", "run", ("config/tile",)),
+    StageSpec("fuse", "tile", ("config/fuse",)),
+    StageSpec("merge", "run", ("config/merge",)),
+)
+STAGE_NAMES = tuple(s.name for s in STAGES)
+FINGERPRINT_NAMES = tuple(n for s in STAGES for n in s.inputs)
+
+ARRAYS = (
+    ArraySpec("depth", "infer", "float32", None, 0.0),
+    ArraySpec("prob", "infer", "float32", None, 0.0),
+    ArraySpec("filtered_depth", "filter", "float32", None, 0.0),
+    ArraySpec("mask", "filter", "bool", None, False),
+    ArraySpec("c_geo", "filter", "float32", None, 0.0),
+    ArraySpec("num_consistent", "filter", "uint8", None, 0),
+    ArraySpec("ground_bounds", "filter", "float64", (4,), float("nan")),  # u0, v0, u1, v1
+    ArraySpec("num_points", "filter", "int64", (), 0),
+)
+
+
+class IncompatibleStoreError(ValueError):
+    """The existing store was made for another scene shape or with other inputs."""
+
+
+class CorruptChunkError(RuntimeError):
+    """A view's chunk is missing or fails its checksum; ``reason`` is 'missing' or 'corrupt'."""
+
+    def __init__(self, message: str, array: str, view: int, reason: Literal["missing", "corrupt"]):
+        super().__init__(message)
+        self.array, self.view, self.reason = array, view, reason
+
+
+@dataclass(frozen=True)
+class FailureRecord:
+    """The last failed attempt at one key."""
+
+    stage: str
+    key: int | str
+    label: str | None
+    error: str
+    traceback: str | None
+    time_utc: str
+    host: str
+    pid: int
+
+
+def _stage(name: str) -> StageSpec:
+    for spec in STAGES:
+        if spec.name == name:
+            return spec
+    raise ValueError(f"unknown stage {name!r}; stages are {', '.join(STAGE_NAMES)}")
+
+
+def _stage_arrays(stage: str) -> tuple[ArraySpec, ...]:
+    return tuple(a for a in ARRAYS if a.stage == stage)
+
+
+def _now_utc() -> str:
+    return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+
+
+def _write_json_atomic(path: Path, data: dict) -> None:
+    """Write ``data`` to ``path`` through a temporary file in the same folder and a rename."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.parent / f".{path.name}.{uuid.uuid4().hex}.tmp"
+    try:
+        tmp.write_text(json.dumps(data, indent=1, sort_keys=True))
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def _json_ready(config: dict, what: str) -> dict:
+    def default(value):
+        if isinstance(value, Path):
+            return str(value)
+        raise TypeError(f"{what}: {type(value).__name__} value {value!r} is not JSON-serialisable")
+    if not isinstance(config, dict):
+        raise TypeError(f"{what}: expected a dict, got {type(config).__name__}")
+    return json.loads(json.dumps(config, default=default))
+
+
+def _check_fingerprints(fingerprints: dict) -> dict[str, str]:
+    missing = [n for n in FINGERPRINT_NAMES if n not in fingerprints]
+    unknown = [n for n in fingerprints if n not in FINGERPRINT_NAMES]
+    if missing or unknown:
+        raise ValueError(f"run store fingerprints: missing {missing}, unknown {unknown}; "
+                         f"expected exactly {list(FINGERPRINT_NAMES)}")
+    return {n: str(fingerprints[n]) for n in FINGERPRINT_NAMES}
+
+
+class RunStore:
+    """Handle on a run folder; cheap to create, pickles as its path."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self._group = None
+        self._arrays: dict = {}
+
+    def __getstate__(self) -> dict:
+        return {"path": str(self.path)}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(state["path"])
+
+    def __repr__(self) -> str:
+        return f"RunStore({str(self.path)!r})"
+
+    @property
+    def zarr_path(self) -> Path:
+        return self.path / "store.zarr"
+
+    # --- creation and opening -------------------------------------------------------------
+    @classmethod
+    def create_or_open(cls, path: str | Path, num_views: int, height: int, width: int,
+                       fingerprints: dict, config: dict, restart_from: str | None = None) -> "RunStore":
+        """Create the store, or open an existing one made for the same inputs (driver only).
+
+        An existing store must have the same (V, H, W). When an input fingerprint changed,
+        this raises ``IncompatibleStoreError`` naming the stages it invalidates, unless
+        ``restart_from`` names that stage or an earlier one: that stage's and later stages'
+        markers are cleared and the new fingerprints recorded. ``restart_from`` also redoes
+        stages whose inputs did not change.
+        """
+        fingerprints = _check_fingerprints(fingerprints)
+        config = _json_ready(config, "run store config")
+        if restart_from is not None:
+            _stage(restart_from)
+        store = cls(path)
+        if not (store.zarr_path / "zarr.json").exists():
+            store._create(num_views, height, width, fingerprints, config)
+            return store
+        store._check_layout(num_views, height, width)
+        invalid = store.check_compatible(fingerprints)
+        if restart_from is not None:
+            store.restart_from(restart_from, fingerprints, config)
+        elif invalid:
+            raise IncompatibleStoreError(store._incompatibility_message(fingerprints, invalid))
+        else:
+            store._open_group().attrs.update({"config": config})
+        return store
+
+    @classmethod
+    def open(cls, path: str | Path) -> "RunStore":
+        """Open an existing store (workers, ``d2hc status``); FileNotFoundError when there is none."""
+        store = cls(path)
+        store._open_group()
+        return store
+
+    def _create(self, num_views, height, width, fingerprints, config) -> None:
+        for name, n in (("num_views", num_views), ("height", height), ("width", width)):
+            if int(n) != n or n < 1:
+                raise ValueError(f"run store: {name} must be a positive integer, got {n!r}")
+        self.path.mkdir(parents=True, exist_ok=True)
+        for stale in ("done", "failures"):  # markers of a store that was deleted
+            shutil.rmtree(self.path / stale, ignore_errors=True)
+        tmp = self.path / f".store.zarr.{uuid.uuid4().hex}.tmp"
+        attrs = {"d2hc_run_store": STORE_FORMAT, "num_views": int(num_views), "height": int(height),
+                 "width": int(width), "config": config,
+                 "stages": {s.name: {n: fingerprints[n] for n in s.inputs} for s in STAGES}}
+        group = zarr.open_group(tmp, mode="w-", zarr_format=3, attributes=attrs)
+        for spec in ARRAYS:
+            item = (int(height), int(width)) if spec.item_shape is None else spec.item_shape
+            group.create_array(spec.name, shape=(int(num_views), *item), chunks=(1, *item),
+                               dtype=spec.dtype, fill_value=spec.fill_value,
+                               compressors=[ZstdCodec(level=3), Crc32cCodec()],
+                               attributes={"stage": spec.stage})
+        try:
+            os.rename(tmp, self.zarr_path)
+        except OSError:  # another driver created it first
+            shutil.rmtree(tmp, ignore_errors=True)
+            if not (self.zarr_path / "zarr.json").exists():
+                raise
+
+    def _open_group(self):
+        if self._group is None:
+            if not (self.zarr_path / "zarr.json").exists():
+                raise FileNotFoundError(f"no run store at {self.zarr_path}")
+            group = zarr.open_group(self.zarr_path, mode="r+", zarr_format=3)
+            if group.attrs.get("d2hc_run_store") != STORE_FORMAT:
+                raise ValueError(f"{self.zarr_path} is not a d2hc run store (format {STORE_FORMAT})")
+            self._group = group
+        return self._group
+
+    def _array(self, name: str):
+        if name not in self._arrays:
+            # write_empty_chunks: a view whose data equals the fill value still gets its chunk,
+            # so a missing chunk always means unwritten or lost data
+            self._arrays[name] = self._open_group()[name].with_config({"write_empty_chunks": True})
+        return self._arrays[name]
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        """(V, H, W) of the per-view image arrays."""
+        a = self._open_group().attrs
+        return int(a["num_views"]), int(a["height"]), int(a["width"])
+
+    @property
+    def config(self) -> dict:
+        """The resolved config recorded by the last run."""
+        return dict(self._open_group().attrs["config"])
+
+    def _check_layout(self, num_views, height, width) -> None:
+        have = self.shape
+        if have != (num_views, height, width):
+            raise IncompatibleStoreError(
+                f"run store {self.zarr_path} holds {have[0]} views of {have[1]}x{have[2]} (HxW) but "
+                f"this run has {num_views} views of {height}x{width}; use a new output folder "
+                f"or delete {self.path}")
+
+    # --- fingerprints and restarts ----------------------------------------------------------
+    def recorded_fingerprints(self) -> dict[str, dict[str, str]]:
+        """Per stage, the fingerprints of its direct inputs when its markers were last cleared."""
+        return {k: dict(v) for k, v in self._open_group().attrs["stages"].items()}
+
+    def changed_inputs(self, fingerprints: dict) -> dict[str, list[str]]:
+        """Per stage with a change, the names of its direct inputs whose fingerprint differs."""
+        fingerprints = _check_fingerprints(fingerprints)
+        recorded = self.recorded_fingerprints()
+        out = {}
+        for spec in STAGES:
+            changed = [n for n in spec.inputs if recorded.get(spec.name, {}).get(n) != fingerprints[n]]
+            if changed:
+                out[spec.name] = changed
+        return out
+
+    def check_compatible(self, fingerprints: dict) -> list[str]:
+        """Stages the new fingerprints invalidate: the first changed stage and all later ones."""
+        changed = self.changed_inputs(fingerprints)
+        for i, name in enumerate(STAGE_NAMES):
+            if name in changed:
+                return list(STAGE_NAMES[i:])
+        return []
+
+    def _incompatibility_message(self, fingerprints: dict, invalid: list[str]) -> str:
+        changes = "; ".join(f"{stage}: {', '.join(names)} changed"
+                            for stage, names in self.changed_inputs(fingerprints).items())
+        return (f"run store {self.path} was made with other inputs ({changes}); the results of "
+                f"{', '.join(invalid)} would be stale. Rerun with --restart-from {invalid[0]} "
+                f"(redoes {invalid[0]} and later stages) or use a new output folder")
+
+    def restart_from(self, stage: str, fingerprints: dict | None = None,
+                     config: dict | None = None) -> None:
+        """Clear the done markers and failure records of ``stage`` and every later stage (driver only).
+
+        With ``fingerprints``, record them for those stages; it is an error when they also
+        invalidate an earlier stage. Markers are cleared before the fingerprints are recorded,
+        so an interrupted restart is refused again on the next run instead of trusting stale
+        markers. The data arrays are left as they are: their views are rewritten when redone.
+        """
+        start = STAGE_NAMES.index(_stage(stage).name)
+        if fingerprints is not None:
+            fingerprints = _check_fingerprints(fingerprints)
+            invalid = self.check_compatible(fingerprints)
+            if invalid and STAGE_NAMES.index(invalid[0]) < start:
+                raise IncompatibleStoreError(
+                    self._incompatibility_message(fingerprints, invalid)
+                    + f" (--restart-from {stage} would keep stale {invalid[0]} results)")
+        for name in STAGE_NAMES[start:]:
+            for kind in ("done", "failures"):
+                folder = self.path / kind / name
+                if folder.exists():
+                    trash = self.path / kind / f".{name}.{uuid.uuid4().hex}.trash"
+                    os.rename(folder, trash)  # atomic: the stage is cleared all at once
+                    shutil.rmtree(trash)
+        group = self._open_group()
+        if fingerprints is not None:
+            stages = self.recorded_fingerprints()
+            for spec in STAGES[start:]:
+                stages[spec.name] = {n: fingerprints[n] for n in spec.inputs}
+            group.attrs.update({"stages": stages})
+        if config is not None:
+            group.attrs.update({"config": _json_ready(config, "run store config")})
+
+    # --- keys and markers -------------------------------------------------------------------
+    def _key_file(self, stage: str, key) -> str:
+        spec = _stage(stage)
+        if spec.keyed_by == "view":
+            if isinstance(key, (bool, np.bool_)) or not isinstance(key, (int, np.integer)):
+                raise TypeError(f"stage {stage}: keys are view indices (int), got {key!r}")
+            if not 0 <= key < self.shape[0]:
+                raise IndexError(f"stage {stage}: view {key} out of range 0..{self.shape[0] - 1}")
+            return f"{int(key):06d}"
+        if not isinstance(key, str) or not _KEY.match(key):
+            raise ValueError(f"stage {stage}: keys are names of letters, digits, '_', '.', '-', "
+                             f"got {key!r}")
+        return key
+
+    def _parse_key(self, stage: str, name: str):
+        return int(name) if _stage(stage).keyed_by == "view" else name
+
+    def _marker(self, kind: str, stage: str, key) -> Path:
+        return self.path / kind / stage / f"{self._key_file(stage, key)}.json"
+
+    def is_done(self, stage: str, key, verify: bool = False) -> bool:
+        """True when ``key`` of ``stage`` is marked done.
+
+        With ``verify`` (view stages), also read back the key's chunks; a missing or corrupt
+        chunk removes the marker and returns False, so the view is redone.
+        """
+        marker = self._marker("done", stage, key)
+        if not marker.exists():
+            return False
+        if verify and _stage(stage).keyed_by == "view" and self.damaged_arrays(stage, key):
+            marker.unlink(missing_ok=True)
+            return False
+        return True
+
+    def mark_done(self, stage: str, key, info: dict | None = None) -> None:
+        """Mark ``key`` done (after all its outputs are written) and drop any failure record."""
+        marker = self._marker("done", stage, key)
+        record = {"stage": stage, "key": key if isinstance(key, str) else int(key),
+                  "time_utc": _now_utc(), "host": socket.gethostname(), "pid": os.getpid(),
+                  **(info or {})}
+        _write_json_atomic(marker, _json_ready(record, f"done marker {marker}"))
+        self._marker("failures", stage, key).unlink(missing_ok=True)
+
+    def mark_failed(self, stage: str, key, error: BaseException | str,
+                    label: str | None = None) -> None:
+        """Record that ``key`` failed with ``error`` (kept for ``d2hc status``); it is not done."""
+        if isinstance(error, BaseException):
+            message = f"{type(error).__name__}: {error}"
+            trace = "".join(traceback.format_exception(error))
+        else:
+            message, trace = str(error), None
+        self._marker("done", stage, key).unlink(missing_ok=True)
+        _write_json_atomic(self._marker("failures", stage, key), {
+            "stage": stage, "key": key if isinstance(key, str) else int(key), "label": label,
+            "error": message, "traceback": trace, "time_utc": _now_utc(),
+            "host": socket.gethostname(), "pid": os.getpid()})
+
+    def _listed(self, kind: str, stage: str) -> list:
+        folder = self.path / kind / _stage(stage).name
+        if not folder.is_dir():
+            return []
+        names = [e.name[:-5] for e in os.scandir(folder)
+                 if e.name.endswith(".json") and not e.name.startswith(".")]
+        return sorted(self._parse_key(stage, n) for n in names)
+
+    def done_keys(self, stage: str) -> list:
+        """Keys of ``stage`` marked done, sorted (ints for view stages)."""
+        return self._listed("done", stage)
+
+    def done_mask(self, stage: str) -> np.ndarray:
+        """(V,) bool: which views a view stage has marked done."""
+        if _stage(stage).keyed_by != "view":
+            raise ValueError(f"done_mask: stage {stage} is not keyed by view")
+        mask = np.zeros(self.shape[0], dtype=bool)
+        mask[np.asarray(self.done_keys(stage), dtype=np.int64)] = True
+        return mask
+
+    def summary(self) -> list[tuple[str, int, int, int | None]]:
+        """Per stage in pipeline order: (stage, done, failed, total keys or None when not known)."""
+        num_views = self.shape[0]
+        return [(s.name, len(self.done_keys(s.name)), len(self._listed("failures", s.name)),
+                 num_views if s.keyed_by == "view" else 1 if s.keyed_by == "run" else None)
+                for s in STAGES]
+
+    def failures(self, stage: str | None = None) -> list[FailureRecord]:
+        """Failure records of one stage, or of all stages in pipeline order."""
+        out = []
+        for name in STAGE_NAMES if stage is None else (stage,):
+            for key in self._listed("failures", name):
+                path = self._marker("failures", name, key)
+                try:
+                    data = json.loads(path.read_text())
+                    out.append(FailureRecord(name, key, data.get("label"), data["error"],
+                                             data.get("traceback"), data["time_utc"],
+                                             data["host"], int(data["pid"])))
+                except (OSError, ValueError, KeyError) as exc:
+                    out.append(FailureRecord(name, key, None,
+                                             f"unreadable failure record {path}: {exc}",
+                                             None, "", "", -1))
+        return out
+
+    # --- per-view data ----------------------------------------------------------------------
+    def write_view(self, stage: str, view: int, info: dict | None = None, **arrays) -> None:
+        """Write all of a view stage's arrays for ``view``, then mark it done.
+
+        ``arrays`` must name exactly the stage's arrays (infer: depth, prob; filter:
+        filtered_depth, mask, c_geo, num_consistent, ground_bounds, num_points), each of the
+        per-view shape ((H, W), (4,) or ()) and castable to the stored dtype ('same_kind').
+        Rewriting a done view first removes its marker, so an interrupted rewrite is redone.
+        """
+        specs = {a.name: a for a in _stage_arrays(stage)}
+        if _stage(stage).keyed_by != "view":
+            raise ValueError(f"write_view: stage {stage} stores no per-view arrays; use mark_done")
+        if set(arrays) != set(specs):
+            raise ValueError(f"write_view({stage}): expected arrays {sorted(specs)}, "
+                             f"got {sorted(arrays)}")
+        self._key_file(stage, view)
+        _, height, width = self.shape
+        ready = {}
+        for name, value in arrays.items():
+            spec, value = specs[name], np.asarray(arrays[name])
+            item = (height, width) if spec.item_shape is None else spec.item_shape
+            if value.shape != item or not np.can_cast(value.dtype, spec.dtype, "same_kind"):
+                raise ValueError(f"write_view({stage}, view {view}): {name} must be {spec.dtype} "
+                                 f"of shape {item}, got {value.dtype} of shape {value.shape}")
+            ready[name] = value.astype(spec.dtype, copy=False)
+        self._marker("done", stage, view).unlink(missing_ok=True)
+        for name, value in ready.items():
+            self._array(name)[int(view)] = value
+        self.mark_done(stage, view, info)
+
+    def _chunk_path(self, name: str, view: int) -> Path:
+        array = self._array(name)
+        coords = (int(view),) + (0,) * (array.ndim - 1)
+        return self.zarr_path / name / array.metadata.encode_chunk_key(coords)
+
+    def read(self, name: str, view: int) -> np.ndarray:
+        """One view of array ``name``; CorruptChunkError when its chunk is missing or damaged."""
+        if name not in {a.name for a in ARRAYS}:
+            raise ValueError(f"unknown array {name!r}; arrays are {[a.name for a in ARRAYS]}")
+        if not 0 <= view < self.shape[0]:
+            raise IndexError(f"read({name}): view {view} out of range 0..{self.shape[0] - 1}")
+        path = self._chunk_path(name, view)
+        if not path.exists():
+            raise CorruptChunkError(f"{name} of view {view}: no chunk at {path} "
+                                    f"(not written yet, or lost)", name, int(view), "missing")
+        try:
+            return self._array(name)[int(view)]
+        except (ValueError, RuntimeError) as exc:  # crc32c mismatch, undecodable zstd frame
+            raise CorruptChunkError(f"{name} of view {view}: chunk {path} is corrupt ({exc})",
+                                    name, int(view), "corrupt") from exc
+
+    def read_view(self, stage: str, view: int) -> dict[str, np.ndarray]:
+        """All arrays a view stage wrote for ``view``, by name."""
+        return {a.name: self.read(a.name, view) for a in _stage_arrays(stage)}
+
+    def damaged_arrays(self, stage: str, view: int) -> list[str]:
+        """Names of the stage's arrays whose chunk for ``view`` is missing or corrupt."""
+        damaged = []
+        for spec in _stage_arrays(stage):
+            try:
+                self.read(spec.name, view)
+            except CorruptChunkError:
+                damaged.append(spec.name)
+        return damaged
