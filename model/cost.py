@@ -1,10 +1,13 @@
 """Multi-view cost aggregation: variance (MVSNet, the paper) or the released per-view gate.
 
-Both map reference features (B, C, H, W) and warped source features (B, N, C, H, W) to a cost
-(B, C, H, W) where lower means better agreement.
+Both map reference features (B, C, H, W) and the warped source features, given one view at a
+time as an iterable of (B, C, H, W) maps, to a cost (B, C, H, W) where lower means better
+agreement. Consuming views one by one keeps memory independent of the number of views.
 """
 
 from __future__ import annotations
+
+from collections.abc import Iterable
 
 import torch
 from torch import nn
@@ -15,9 +18,14 @@ from model.layers import ConvGnRelu, group_norm
 class VarianceCost(nn.Module):
     """Mean squared deviation over all views (reference included) per channel."""
 
-    def forward(self, ref: torch.Tensor, warped: torch.Tensor) -> torch.Tensor:
-        views = torch.cat([ref[:, None], warped], dim=1)
-        return views.var(dim=1, unbiased=False)
+    def forward(self, ref: torch.Tensor, warped: Iterable[torch.Tensor]) -> torch.Tensor:
+        total, total_sq, count = ref.clone(), ref * ref, 1
+        for view in warped:
+            total += view
+            total_sq.addcmul_(view, view)
+            count += 1
+        mean = total.div_(count)
+        return total_sq.div_(count).addcmul_(mean, mean, value=-1.0).clamp_(min=0.0)
 
 
 class Residual1x1(nn.Module):
@@ -35,7 +43,7 @@ class Residual1x1(nn.Module):
 class ViewGate(nn.Module):
     """Visibility weight in (0, 1) per source view and pixel from its squared difference.
 
-    (B*N, C, H, W) -> (B*N, 1, H, W): sigmoid(conv1x1(Residual1x1(ConvGR(C -> 4, 3x3)))).
+    (B, C, H, W) -> (B, 1, H, W): sigmoid(conv1x1(Residual1x1(ConvGR(C -> 4, 3x3)))).
     """
 
     def __init__(self, channels: int, hidden: int = 4):
@@ -54,8 +62,14 @@ class GatedCost(nn.Module):
         super().__init__()
         self.gate = gate
 
-    def forward(self, ref: torch.Tensor, warped: torch.Tensor) -> torch.Tensor:
-        B, N, C, H, W = warped.shape
-        sq = (warped - ref[:, None]) ** 2
-        w = self.gate(sq.reshape(B * N, C, H, W)).view(B, N, 1, H, W)
-        return ((w + 1.0) * sq).mean(dim=1)
+    def forward(self, ref: torch.Tensor, warped: Iterable[torch.Tensor]) -> torch.Tensor:
+        total, count = None, 0
+        for view in warped:
+            sq = (view - ref).square_()
+            term = sq.mul_(self.gate(sq).add_(1.0)) if not torch.is_grad_enabled() else \
+                sq * (self.gate(sq) + 1.0)
+            total = term if total is None else total.add_(term)
+            count += 1
+        if total is None:
+            raise ValueError("GatedCost needs at least one source view")
+        return total.div_(count)

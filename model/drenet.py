@@ -8,10 +8,11 @@ final 3x3 layer. Every layer has stride 1: (B, 3, H, W) -> (B, C, H, W).
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from model.config import FeatureConfig
-from model.layers import ConvGnRelu
+from model.layers import ConvGnRelu, group_norm
 
 
 class DRENet(nn.Module):
@@ -29,16 +30,16 @@ class DRENet(nn.Module):
         self.conv1_2 = ConvGnRelu(c, c)
         self.conv2_1 = ConvGnRelu(c, c, dilation=4)
         self.conv2_2 = ConvGnRelu(c, c)
+        self.head = nn.Conv2d(3 * c, config.out_channels, 3, padding=1)
         if config.head == "conv":
-            self.head = nn.Conv2d(3 * c, config.out_channels, 3, padding=1)
+            self.head_activation = nn.Identity()
         else:
-            self.head = ConvGnRelu(3 * c, config.out_channels)
+            self.head_activation = nn.Sequential(group_norm(config.out_channels), nn.ReLU(inplace=True))
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         x = self.conv0_2(self.conv0_1(self.conv0_0(images)))
-        branches = (
-            self.conv0_3(x),
-            self.conv1_2(self.conv1_1(x)),
-            self.conv2_2(self.conv2_1(x)),
-        )
-        return self.head(torch.cat(branches, dim=1))
+        w0, w1, w2 = self.head.weight.split(self.conv0_3[0].out_channels, dim=1)
+        out = F.conv2d(self.conv0_3(x), w0, self.head.bias, padding=1)
+        out = out.add_(F.conv2d(self.conv1_2(self.conv1_1(x)), w1, padding=1))
+        out = out.add_(F.conv2d(self.conv2_2(self.conv2_1(x)), w2, padding=1))
+        return self.head_activation(out)

@@ -25,7 +25,8 @@ class ConvLSTMCell(nn.Module):
     """ConvLSTM cell; one 3x3 conv over [x, h] gives the gates in the order i, f, o, g.
 
     ``forward(x (B, Cin, H, W), state ((B, Ch, H, W), (B, Ch, H, W)) or None) -> (h, c)``;
-    c = f * c_prev + i * g, h = o * tanh(c).
+    c = f * c_prev + i * g, h = o * tanh(c). Without autograd (inference) the state tensors are
+    updated in place and returned, so stepping allocates no new state.
     """
 
     def __init__(self, in_channels: int, hidden_channels: int):
@@ -35,13 +36,22 @@ class ConvLSTMCell(nn.Module):
 
     def forward(self, x: torch.Tensor, state: LSTMState | None) -> LSTMState:
         if state is None:
-            zeros = x.new_zeros(x.shape[0], self.hidden_channels, x.shape[2], x.shape[3])
-            state = (zeros, zeros)
+            shape = (x.shape[0], self.hidden_channels, x.shape[2], x.shape[3])
+            state = (x.new_zeros(shape), x.new_zeros(shape))
         h_prev, c_prev = state
         gates = self.conv(torch.cat([x, h_prev], dim=1))
-        i, f, o, g = torch.split(gates, self.hidden_channels, dim=1)
-        c = torch.sigmoid(f) * c_prev + torch.sigmoid(i) * torch.tanh(g)
-        h = torch.sigmoid(o) * torch.tanh(c)
+        n = self.hidden_channels
+        if torch.is_grad_enabled():
+            i, f, o = torch.sigmoid(gates[:, :3 * n]).split(n, dim=1)
+            g = torch.tanh(gates[:, 3 * n:])
+            c = torch.addcmul(f * c_prev, i, g)
+            return o * torch.tanh(c), c
+        # Inference: the same arithmetic in place (gates, then the state itself).
+        gates[:, :3 * n].sigmoid_()
+        gates[:, 3 * n:].tanh_()
+        i, f, o, g = gates.split(n, dim=1)
+        c = c_prev.mul_(f).addcmul_(i, g)
+        h = torch.tanh(c, out=h_prev).mul_(o)
         return h, c
 
 

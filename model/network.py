@@ -75,15 +75,18 @@ class DHRMVSNet(nn.Module):
         """Extract features of all views once and precompute the warps."""
         check_inputs(images, K, cam_from_world)
         B, V, _, H, W = images.shape
-        feats = self.features(normalize_images(images).flatten(0, 1)).unflatten(0, (B, V))
+        normalized = normalize_images(images)
+        # One view at a time: the peak of DRENet's activations is that of a single view.
+        feats = torch.stack([self.features(normalized[:, v]) for v in range(V)], dim=1)
         warper = HomographyWarper(K, cam_from_world, H, W, dtype=torch.float32)
         return SweepContext(feats[:, 0], feats[:, 1:], warper)
 
     def step(self, context: SweepContext, depth: torch.Tensor,
              states: list[LSTMState] | None = None) -> tuple[torch.Tensor, list[LSTMState]]:
         """Logit (B, H, W) for the plane ``depth`` (B,) and the updated recurrent state."""
-        warped = context.warper(context.src_features, depth)
-        cost = -self.cost(context.ref_features, warped.to(context.ref_features.dtype))
+        src, warper = context.src_features, context.warper
+        warped = (warper.warp_view(src, j, depth) for j in range(warper.num_sources))
+        cost = self.cost(context.ref_features, warped).neg_()
         return self.regularizer.step(cost, states)
 
     def forward(self, images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor,

@@ -42,7 +42,8 @@ class HomographyWarper:
     """Warps source features (B, N, C, H, W) to reference depths; the pixel grid is precomputed.
 
     ``warper(src, depth)`` with depth (B,) (one fronto-parallel plane per batch item) or
-    (B, H, W) (per-pixel depth) returns (B, N, C, H, W).
+    (B, H, W) (per-pixel depth) returns (B, N, C, H, W); ``warper.warp_view(src, j, depth)`` returns
+    source view j alone, (B, C, H, W).
     """
 
     def __init__(self, K: torch.Tensor, cam_from_world: torch.Tensor, height: int, width: int,
@@ -56,14 +57,24 @@ class HomographyWarper:
         self.offset = t.to(dtype)[..., None]                               # (B, N, 3, 1)
         self.height, self.width = height, width
 
-    def sample_grid(self, depth: torch.Tensor) -> torch.Tensor:
-        """Normalised sampling grid (B, N, H, W, 2) for ``depth`` (B,) or (B, H, W)."""
+    @property
+    def num_sources(self) -> int:
+        return self.rays.shape[1]
+
+    def sample_grid(self, depth: torch.Tensor, view: int | None = None) -> torch.Tensor:
+        """Normalised sampling grid (B, N, H, W, 2) for ``depth`` (B,) or (B, H, W).
+
+        With ``view`` given, only that source view's grid, as (B, 1, H, W, 2).
+        """
         B = self.rays.shape[0]
         if depth.ndim == 1:
             d = depth.to(self.rays.dtype).view(B, 1, 1, 1)
         else:
             d = depth.to(self.rays.dtype).reshape(B, 1, 1, -1)
-        p = self.rays * d + self.offset                                    # (B, N, 3, HW)
+        rays, offset = self.rays, self.offset
+        if view is not None:
+            rays, offset = rays[:, view:view + 1], offset[:, view:view + 1]
+        p = rays * d + offset                                              # (B, N, 3, HW)
         z = p[:, :, 2]
         behind = z <= _MIN_DEPTH
         z = torch.where(behind, torch.ones_like(z), z)
@@ -80,3 +91,9 @@ class HomographyWarper:
         out = F.grid_sample(src.reshape(B * N, C, Hs, Ws), grid.reshape(B * N, self.height, self.width, 2),
                             mode="bilinear", padding_mode="zeros", align_corners=True)
         return out.view(B, N, C, self.height, self.width)
+
+    def warp_view(self, src: torch.Tensor, view: int, depth: torch.Tensor) -> torch.Tensor:
+        """Source view ``view`` of ``src`` (B, N, C, H, W) warped to ``depth``: (B, C, H, W)."""
+        grid = self.sample_grid(depth, view)[:, 0].to(src.dtype)
+        return F.grid_sample(src[:, view], grid, mode="bilinear", padding_mode="zeros",
+                             align_corners=True)

@@ -112,7 +112,7 @@ def test_released_layout_has_the_published_shapes():
     assert sum(p.numel() for p in net.parameters()) == 198_706
     expected = {
         "feature.conv0_0.0.weight": (16, 3, 3, 3), "feature.conv0_1.0.weight": (32, 16, 3, 3),
-        "feature.conv2_2.0.weight": (32, 32, 3, 3), "feature.conv.weight": (32, 96, 3, 3),
+        "feature.conv2_2.0.weight": (32, 32, 3, 3), "feature.conv.weight": (32, 96, 3, 3), "feature.conv.bias": (32,),
         "cost_regularization.cell_list.0.conv.weight": (64, 48, 3, 3),
         "cost_regularization.cell_list.1.conv.weight": (64, 32, 3, 3),
         "cost_regularization.cell_list.2.conv.weight": (64, 32, 3, 3),

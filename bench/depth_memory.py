@@ -1,0 +1,112 @@
+"""Peak memory and time per view of streaming depth inference, against full-volume baselines.
+
+Run: ``.venv/bin/python bench/depth_memory.py [--views 3] [--device cpu|cuda]``
+
+Measured in one run, printed as a table and as ratios:
+- streaming (``model.inference.estimate_depth``) at 160x128 and 320x256 for D = 32..256;
+- ratio of peak memory at D=256 to D=32 (target <= 1.1);
+- a logits-volume baseline (the training forward under no_grad: all D logits held, then
+  softmax, arg-max and max) and a cost-volume baseline (all D cost maps built first, MVSNet
+  style, then regularised) at D=256; streaming peak as a share of each (target <= 0.25).
+Peak memory counts live tensors (``bench/memtrack.py``: exact on CPU, allocator stats on CUDA).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+
+from memtrack import peak_memory
+from model.config import ModelConfig
+from model.hypotheses import DepthSampling
+from model.inference import estimate_depth
+from model.network import DHRMVSNet
+
+SIZES = ((160, 128), (320, 256))
+DEPTHS = (32, 64, 128, 256)
+
+
+def make_inputs(views: int, width: int, height: int, device):
+    g = torch.Generator().manual_seed(0)
+    images = torch.rand(1, views, 3, height, width, generator=g)
+    K = torch.tensor([[1.2 * width, 0, (width - 1) / 2], [0, 1.2 * width, (height - 1) / 2], [0, 0, 1]])
+    T = torch.eye(4).expand(1, views, 4, 4).clone()
+    for v in range(1, views):
+        T[0, v, 0, 3] = 0.05 * v
+    return images.to(device), K.expand(1, views, 3, 3).clone().to(device), T.to(device)
+
+
+def logits_volume_baseline(net, images, K, T, hyp):
+    """All D logits held, then softmax over depth: depth and probability of the winner."""
+    with torch.inference_mode():
+        prob = torch.softmax(net(images, K, T, hyp), dim=1)
+        best, index = prob.max(dim=1)
+        return hyp.gather(1, index.flatten(1)).view_as(best), best
+
+
+def cost_volume_baseline(net, images, K, T, hyp):
+    """MVSNet-style: the (D, C, H, W) cost volume first, then the regulariser over it."""
+    with torch.inference_mode():
+        ctx = net.prepare(images, K, T)
+        src, warper = ctx.src_features, ctx.warper
+        volume = torch.stack([net.cost(ctx.ref_features, (warper.warp_view(src, j, hyp[:, i])
+                                                          for j in range(warper.num_sources))).neg_()
+                              for i in range(hyp.shape[1])], dim=1)
+        states, logits = None, []
+        for i in range(hyp.shape[1]):
+            logit, states = net.regularizer.step(volume[:, i], states)
+            logits.append(logit)
+        prob = torch.softmax(torch.stack(logits, dim=1), dim=1)
+        return prob.max(dim=1)
+
+
+def measure(fn, device, repeats=1):
+    with peak_memory(device) as mem:
+        fn()
+    start = time.perf_counter()
+    for _ in range(repeats):
+        fn()
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    return mem["peak_bytes"] / 2**20, (time.perf_counter() - start) / repeats
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--views", type=int, default=3, help="views per sample (reference included)")
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--threads", type=int, default=0, help="torch threads (0: leave default)")
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    torch.manual_seed(0)
+    net = DHRMVSNet(ModelConfig()).to(device).eval()
+    print(f"device {device}, torch threads {torch.get_num_threads()}, views {args.views}, "
+          f"model_released ({sum(p.numel() for p in net.parameters())} parameters)")
+    print(f"{'size':>9} {'D':>4} {'stream MB':>10} {'s/view':>8}")
+    ratios = []
+    for width, height in SIZES:
+        images, K, T = make_inputs(args.views, width, height, device)
+        peaks = {}
+        for D in DEPTHS:
+            hyp = DepthSampling(D, "inverse_depth").hypotheses(torch.tensor([2.0], device=device),
+                                                               torch.tensor([10.0], device=device))
+            peak, seconds = measure(lambda: estimate_depth(net, images, K, T, hyp), device)
+            peaks[D] = peak
+            print(f"{width}x{height:<4} {D:>4} {peak:>10.1f} {seconds:>8.2f}", flush=True)
+        full, _ = measure(lambda: logits_volume_baseline(net, images, K, T, hyp), device)
+        cost, _ = measure(lambda: cost_volume_baseline(net, images, K, T, hyp), device)
+        ratios.append((f"{width}x{height}", peaks[256] / peaks[32], peaks[256] / full, full,
+                       peaks[256] / cost, cost))
+    print("\nratios (streaming peak memory)")
+    print(f"{'size':>9} {'D256/D32':>9} {'vs logits-volume':>17} {'(MB)':>8} {'vs cost-volume':>15} {'(MB)':>8}")
+    for size, flat, vs_full, full, vs_cost, cost in ratios:
+        print(f"{size:>9} {flat:>9.3f} {vs_full:>17.3f} {full:>8.1f} {vs_cost:>15.3f} {cost:>8.1f}")
+    print("targets: D256/D32 <= 1.1; streaming <= 0.25 of the full-volume implementation")
+
+
+if __name__ == "__main__":
+    main()
