@@ -1,0 +1,110 @@
+"""PLY point clouds with colours, normals and extra per-point attributes (open3d tensor API).
+
+Layout written: binary little-endian; ``x y z`` double, ``nx ny nz`` float, ``red green blue``
+uchar, then one scalar property per extra attribute in its own type (e.g. ``c_geo`` float,
+``num_consistent`` int). Reading accepts any PLY open3d reads (COLMAP's ``fused.ply`` included);
+positions come back as float64 whatever the file stores.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+import open3d.core as o3c
+
+_STANDARD = ("positions", "colors", "normals")
+_ATTRIBUTE_DTYPES = (np.float32, np.float64, np.int32, np.uint8, np.int8, np.int16, np.uint16,
+                     np.uint32)
+
+
+@dataclass(frozen=True, eq=False)
+class PlyCloud:
+    """Points and their per-point data.
+
+    Fields: ``points`` (P, 3) float64; ``colors`` (P, 3) uint8 or None; ``normals`` (P, 3)
+    float32 or None; ``attributes`` name -> (P,) array (e.g. ``c_geo``, ``num_consistent``).
+    """
+
+    points: np.ndarray
+    colors: np.ndarray | None = None
+    normals: np.ndarray | None = None
+    attributes: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+
+def write_ply(path: str | os.PathLike, cloud: PlyCloud) -> None:
+    """Write ``cloud`` as a binary PLY, atomically (temp file + rename)."""
+    path = Path(path)
+    points = np.ascontiguousarray(cloud.points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"{path}: points must be (P, 3), got shape {points.shape}")
+    count = len(points)
+    pcd = o3d.t.geometry.PointCloud(o3c.Tensor(points))
+    if cloud.colors is not None:
+        colors = np.asarray(cloud.colors)
+        if colors.shape != (count, 3) or colors.dtype != np.uint8:
+            raise ValueError(f"{path}: colors must be ({count}, 3) uint8, got {colors.shape} "
+                             f"{colors.dtype}")
+        pcd.point.colors = o3c.Tensor(np.ascontiguousarray(colors))
+    if cloud.normals is not None:
+        normals = np.asarray(cloud.normals, dtype=np.float32)
+        if normals.shape != (count, 3):
+            raise ValueError(f"{path}: normals must be ({count}, 3), got {normals.shape}")
+        pcd.point.normals = o3c.Tensor(np.ascontiguousarray(normals))
+    for name, values in cloud.attributes.items():
+        values = np.asarray(values)
+        if name in _STANDARD or not name.isidentifier():
+            raise ValueError(f"{path}: attribute name {name!r} is reserved or not an identifier")
+        if values.shape != (count,) or values.dtype.type not in _ATTRIBUTE_DTYPES:
+            raise ValueError(f"{path}: attribute {name!r} must be ({count},) of one of "
+                             f"{[t.__name__ for t in _ATTRIBUTE_DTYPES]}, got {values.shape} "
+                             f"{values.dtype}")
+        pcd.point[name] = o3c.Tensor(np.ascontiguousarray(values.reshape(count, 1)))
+    tmp = path.with_name(path.name + ".tmp.ply")
+    if count == 0:   # open3d refuses empty clouds; a view may keep no pixel
+        tmp.write_bytes(_empty_header(cloud))
+    elif not o3d.t.io.write_point_cloud(str(tmp), pcd, write_ascii=False, compressed=False):
+        raise OSError(f"{path}: open3d could not write the point cloud")
+    os.replace(tmp, path)
+
+
+def _empty_header(cloud: PlyCloud) -> bytes:
+    """The header of a PLY with no vertices but the same properties as ``cloud``."""
+    names = {np.float32: "float", np.float64: "double", np.int32: "int", np.uint8: "uchar",
+             np.int8: "char", np.int16: "short", np.uint16: "ushort", np.uint32: "uint"}
+    lines = ["ply", "format binary_little_endian 1.0", "element vertex 0",
+             "property double x", "property double y", "property double z"]
+    if cloud.normals is not None:
+        lines += [f"property float n{axis}" for axis in "xyz"]
+    if cloud.colors is not None:
+        lines += [f"property uchar {channel}" for channel in ("red", "green", "blue")]
+    lines += [f"property {names[np.asarray(v).dtype.type]} {name}"
+              for name, v in cloud.attributes.items()]
+    return ("\n".join(lines + ["end_header"]) + "\n").encode()
+
+
+def read_ply(path: str | os.PathLike) -> PlyCloud:
+    """Read a PLY point cloud; FileNotFoundError / ValueError naming the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such PLY file")
+    with open(path, "rb") as f:
+        if not f.read(4).startswith(b"ply"):
+            raise ValueError(f"{path}: not a PLY file (it does not start with 'ply')")
+    pcd = o3d.t.io.read_point_cloud(str(path))
+    if "positions" not in pcd.point:
+        raise ValueError(f"{path}: no vertex positions could be read (is it a point-cloud PLY?)")
+    points = pcd.point.positions.numpy().astype(np.float64)
+    colors = pcd.point.colors.numpy() if "colors" in pcd.point else None
+    if colors is not None and colors.dtype != np.uint8:   # float colours in [0, 1]
+        colors = np.clip(np.round(colors * 255.0), 0, 255).astype(np.uint8)
+    normals = pcd.point.normals.numpy().astype(np.float32) if "normals" in pcd.point else None
+    attributes = {name: pcd.point[name].numpy().reshape(-1) for name in pcd.point
+                  if name not in _STANDARD}
+    return PlyCloud(points=points, colors=colors, normals=normals, attributes=attributes)
