@@ -8,7 +8,7 @@ import logging
 import sys
 
 # Subcommand modules under pipeline.commands, in the order ``d2hc --help`` lists them.
-COMMANDS = ("info", "synth")
+COMMANDS = ("info", "convert", "synth", "depth", "eval")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,102 @@
+"""Per-view depth inference on a scene: builds the estimator once, then serves views.
+
+Used by ``d2hc depth`` and the infer stage of ``d2hc run`` (one ``DepthInferencer`` per worker
+process). Inputs come from the scene's files; outputs are numpy (H, W) float32 maps.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from pipeline.checkpoints import DEFAULT_WEIGHTS, load_model
+from pipeline.config import ModelSection
+from pipeline.image_io import read_image
+from pipeline.scene import Scene
+
+log = logging.getLogger(__name__)
+
+
+def resolve_device(name: str) -> torch.device:
+    """``auto`` -> CUDA when available, else CPU; ``cuda`` without a GPU is an error."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ValueError("model.device=cuda but no CUDA device is available")
+    return torch.device(name)
+
+
+def checkpoint_path(config: ModelSection) -> Path:
+    """The weights file a config points to (the shipped model when unset)."""
+    path = Path(config.checkpoint) if config.checkpoint else DEFAULT_WEIGHTS
+    if not path.is_file():
+        where = "model.checkpoint" if config.checkpoint else "the shipped weights"
+        raise FileNotFoundError(f"{where}: checkpoint {path} does not exist")
+    return path
+
+
+@dataclass(frozen=True)
+class ViewBatch:
+    """Tensors of one reference view and its sources, batch size 1 (shapes as the network's)."""
+
+    images: torch.Tensor           # (1, V, 3, H, W) float in [0, 1]
+    K: torch.Tensor                # (1, V, 3, 3)
+    cam_from_world: torch.Tensor   # (1, V, 4, 4)
+    depth_min: torch.Tensor        # (1,)
+    depth_max: torch.Tensor        # (1,)
+
+
+def view_batch(scene: Scene, index: int, num_source_views: int, device: torch.device) -> ViewBatch:
+    """Read the reference view ``index`` and its best ``num_source_views`` neighbours."""
+    ref = scene.views[index]
+    sources = scene.neighbor_indices(index, num_source_views)
+    if not sources:
+        raise ValueError(f"view {ref.name}: no source views (pair list gives it no neighbours)")
+    if ref.depth_min is None or ref.depth_max is None:
+        raise ValueError(f"view {ref.name}: no depth range (cam file or sparse points needed)")
+    views = [ref] + [scene.views[j] for j in sources]
+    for v in views[1:]:
+        if (v.width, v.height) != (ref.width, ref.height):
+            raise ValueError(f"view {v.name} is {v.width}x{v.height} but reference {ref.name} is "
+                             f"{ref.width}x{ref.height}: read the scene with --max-size so all match")
+    images = np.stack([read_image(v) for v in views]).astype(np.float32) / 255.0
+    images = torch.from_numpy(images).permute(0, 3, 1, 2)[None]
+    K = torch.from_numpy(np.stack([v.K for v in views]))[None]
+    T = torch.from_numpy(np.stack([v.cam_from_world for v in views]))[None]
+    return ViewBatch(images.to(device), K.to(device), T.to(device),
+                     torch.tensor([ref.depth_min], dtype=torch.float64, device=device),
+                     torch.tensor([ref.depth_max], dtype=torch.float64, device=device))
+
+
+class DepthInferencer:
+    """Holds the estimator (loaded once) and infers depth + probability for scene views."""
+
+    def __init__(self, config: ModelSection):
+        self.config = config
+        self.device = resolve_device(config.device)
+        threads = config.torch_threads or os.cpu_count() or 1
+        if self.device.type == "cpu" and torch.get_num_threads() != threads:
+            torch.set_num_threads(threads)
+        if config.estimator == "network":
+            path = checkpoint_path(config)
+            self.net, self.metadata = load_model(path, self.device)
+            log.info("loaded %s (%s) on %s", path, self.metadata.get("name", "checkpoint"), self.device)
+        else:
+            self.net, self.metadata = None, {"estimator": "planesweep"}
+
+    def infer(self, scene: Scene, index: int) -> tuple[np.ndarray, np.ndarray]:
+        """Depth (H, W) and winner probability (H, W) of view ``index``, float32 numpy."""
+        batch = view_batch(scene, index, self.config.num_source_views, self.device)
+        hyp = self.config.depth.hypotheses(batch.depth_min, batch.depth_max).float()
+        if self.net is not None:
+            from model.inference import estimate_depth
+            est = estimate_depth(self.net, batch.images, batch.K, batch.cam_from_world, hyp)
+        else:
+            from model.planesweep import PlaneSweepConfig, plane_sweep_depth
+            est = plane_sweep_depth(batch.images, batch.K, batch.cam_from_world, hyp, PlaneSweepConfig())
+        return (est.depth[0].float().cpu().numpy(), est.prob[0].float().cpu().numpy())
