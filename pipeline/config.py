@@ -1,15 +1,32 @@
 """Typed configuration of a run (``configs/pipeline_default.yaml`` holds the defaults).
 
-Sections map onto stages: ``scene`` and ``model`` feed the infer stage. Later stages add their
-own sections. Values can be overridden from the command line with ``--set section.key=value``.
+Sections map onto stages; ``STAGE_SECTIONS`` says which sections each stage's fingerprint in
+the run store (``pipeline.store.STAGES``) covers, so changing a value refuses to resume a run
+whose results it would change:
+
+    config/infer   scene, model (less model.checkpoint, model.device, model.torch_threads: the
+                   checkpoint's bytes have their own fingerprint; device and threads do not
+                   change what is computed)
+    config/filter  filter, ground (view bounds are recorded in the ground frame)
+    config/tile    tile
+    config/fuse    fuse
+    config/merge   merge
+
+``cluster`` says where tasks run and is never fingerprinted. Values can be overridden from the
+command line with ``--set section.key=value``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Literal
 
+from fusion.consistency import FilterConfig
 from model.hypotheses import DepthSampling
+from model.planesweep import PlaneSweepConfig
+from tiling import TilingConfig
+from tiling.ground import UpMethod
 
 
 @dataclass(frozen=True)
@@ -38,6 +55,133 @@ class ModelSection:
     """auto = CUDA when present, else CPU."""
     torch_threads: int = 0
     """torch intra-op threads per process; 0 = all cores (inside Dask: cores per worker)."""
+    planesweep: PlaneSweepConfig = field(default_factory=PlaneSweepConfig)
+    """Settings of the plane-sweep estimator (used when estimator = planesweep)."""
+
+
+@dataclass(frozen=True)
+class FilterSection(FilterConfig):
+    """Consistency filtering of each view against its neighbours (the filter stage).
+
+    Every field of ``fusion.consistency.FilterConfig`` (check, prob_thresh, dynamic_lambda,
+    dynamic_tau, ...) plus how the neighbours are chosen and prepared.
+    """
+
+    num_neighbors: int = 10
+    """Neighbours (best-ranked in the pair list) each view is checked against."""
+    mask_sources_by_prob: bool = True
+    """Blank the neighbours' pixels whose probability is below prob_thresh before checking."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.num_neighbors < 1:
+            raise ValueError(f"filter.num_neighbors must be >= 1, got {self.num_neighbors}")
+
+
+@dataclass(frozen=True)
+class GroundSection:
+    """The ground frame tiles live in (its up axis comes from the cameras)."""
+
+    up_method: UpMethod = "auto"
+    """auto (plane through the camera centres), view_direction or image_up (tiling.ground)."""
+
+
+@dataclass(frozen=True)
+class TileSection:
+    """How the ground plane is cut into tiles (the tile stage)."""
+
+    target_points_per_tile: int = 2_000_000
+    """Tile side chosen so a tile's core holds about this many points (bounds fuse memory)."""
+    tile_size_m: float | None = None
+    """Tile side in scene units; when set it replaces target_points_per_tile."""
+    halo_m: float = 0.0
+    """Views whose points come within this distance of a tile's core are read by that tile."""
+
+    def __post_init__(self) -> None:
+        self.tiling()  # validates
+
+    def tiling(self) -> TilingConfig:
+        """The ``tiling.TilingConfig`` this section describes."""
+        if self.tile_size_m is not None:
+            return TilingConfig(tile_size_m=self.tile_size_m, halo_m=self.halo_m)
+        return TilingConfig(target_points_per_tile=self.target_points_per_tile, halo_m=self.halo_m)
+
+
+@dataclass(frozen=True)
+class FuseSection:
+    """What each tile's point cloud holds (the fuse stage)."""
+
+    voxel_size_m: float | None = None
+    """Average the points in cubes of this side (a grid fixed in the ground frame, so tiles
+    never split a voxel); None keeps every point."""
+    colors: bool = True
+    """Per-point RGB from the view's image."""
+    normals: bool = False
+    """Per-point normals from the fused depth map."""
+    confidences: bool = True
+    """Per-point c_geo (float) and num_consistent (int) attributes."""
+
+    def __post_init__(self) -> None:
+        if self.voxel_size_m is not None and not self.voxel_size_m > 0:
+            raise ValueError(f"fuse.voxel_size_m must be > 0 or null, got {self.voxel_size_m}")
+
+
+@dataclass(frozen=True)
+class MergeSection:
+    """The merged cloud (the merge stage)."""
+
+    file_name: str = "merged.ply"
+    """Name of the merged PLY inside the output folder."""
+
+    def __post_init__(self) -> None:
+        if "/" in self.file_name or not self.file_name.endswith(".ply"):
+            raise ValueError(f"merge.file_name must be a plain file name ending in .ply, "
+                             f"got {self.file_name!r}")
+
+
+@dataclass(frozen=True)
+class ClusterSection:
+    """Where and how the tasks run; never changes a result, so never fingerprinted."""
+
+    scheduler_address: str | None = None
+    """Connect to this Dask scheduler (tcp://host:8786); None = start a LocalCluster;
+    "synchronous" = run every task in this process, one after another (debugging)."""
+    n_workers: int = 0
+    """LocalCluster worker processes; 0 = sized to the machine (cores, and memory / 3 GB)."""
+    threads_per_worker: int = 1
+    """Tasks a LocalCluster worker runs at once."""
+    adapt_min: int | None = None
+    """With adapt_max: let the LocalCluster grow and shrink between these worker counts."""
+    adapt_max: int | None = None
+    """Upper worker count of adaptive scaling."""
+    memory_limit: str = "auto"
+    """Memory limit per LocalCluster worker (Dask syntax: "auto", "4GB", ...)."""
+    dashboard_address: str | None = ":8787"
+    """Where the LocalCluster serves its dashboard (":0" = any free port); None = none."""
+    use_gpu: bool = False
+    """Inference tasks ask for the Dask resource GPU=1 (workers started with --resources GPU=1)."""
+    infer_views_per_task: int = 1
+    """Views per infer task (raise it when a view takes well under 0.2 s)."""
+    filter_views_per_task: int = 4
+    """Views per filter task."""
+    task_retries: int = 1
+    """Dask retries of a task that raised (per-view errors are recorded, not raised)."""
+    verify_on_resume: bool = True
+    """When resuming, read back the chunks of views marked done and redo damaged ones."""
+
+    def __post_init__(self) -> None:
+        for name in ("n_workers", "task_retries"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"cluster.{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("threads_per_worker", "infer_views_per_task", "filter_views_per_task"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"cluster.{name} must be >= 1, got {getattr(self, name)}")
+        if (self.adapt_min is None) != (self.adapt_max is None):
+            raise ValueError("cluster.adapt_min and cluster.adapt_max go together "
+                             f"(got {self.adapt_min!r} and {self.adapt_max!r})")
+        if self.adapt_min is not None and not 0 <= self.adapt_min <= self.adapt_max:
+            raise ValueError(f"cluster: need 0 <= adapt_min <= adapt_max, got "
+                             f"{self.adapt_min}:{self.adapt_max}")
 
 
 @dataclass(frozen=True)
@@ -46,6 +190,45 @@ class RunConfig:
 
     scene: SceneSection = field(default_factory=SceneSection)
     model: ModelSection = field(default_factory=ModelSection)
+    filter: FilterSection = field(default_factory=FilterSection)
+    ground: GroundSection = field(default_factory=GroundSection)
+    tile: TileSection = field(default_factory=TileSection)
+    fuse: FuseSection = field(default_factory=FuseSection)
+    merge: MergeSection = field(default_factory=MergeSection)
+    cluster: ClusterSection = field(default_factory=ClusterSection)
+
+
+# Fingerprint name in pipeline.store.STAGES -> the config sections it covers.
+STAGE_SECTIONS = {
+    "config/infer": ("scene", "model"),
+    "config/filter": ("filter", "ground"),
+    "config/tile": ("tile",),
+    "config/fuse": ("fuse",),
+    "config/merge": ("merge",),
+}
+# Fields that never change what a stage computes, left out of its fingerprint.
+_UNFINGERPRINTED = {"model": ("checkpoint", "device", "torch_threads")}
+
+
+def stage_config(config: RunConfig, name: str) -> dict:
+    """The part of ``config`` that fingerprint ``name`` (e.g. "config/filter") covers."""
+    from configs.loader import to_dict
+
+    out = {}
+    for section in STAGE_SECTIONS[name]:
+        values = to_dict(getattr(config, section))
+        for skipped in _UNFINGERPRINTED.get(section, ()):
+            values.pop(skipped)
+        out[section] = values
+    return out
+
+
+def config_yaml(config: RunConfig) -> str:
+    """The resolved config as YAML (what ``OUT/config.yaml`` holds; loads back unchanged)."""
+    from configs.loader import to_dict
+    import yaml
+
+    return yaml.safe_dump(to_dict(config), sort_keys=False)
 
 
 def load_run_config(path: str | None = None, overrides: list[str] | None = None) -> RunConfig:
@@ -69,6 +252,12 @@ def load_run_config(path: str | None = None, overrides: list[str] | None = None)
             _deep_update(merged[section], values, f"{path}:{section}")
         config = build_dataclass(RunConfig, merged, where=str(path))
     return apply_overrides(config, overrides or [])
+
+
+def replace_section(config: RunConfig, section: str, **changes) -> RunConfig:
+    """A copy of ``config`` with fields of one section replaced."""
+    return dataclasses.replace(config, **{section: dataclasses.replace(getattr(config, section),
+                                                                       **changes)})
 
 
 def _deep_update(target: dict, values: dict, where: str) -> None:

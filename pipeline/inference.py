@@ -97,6 +97,7 @@ class DepthInferencer:
             from model.inference import estimate_depth
             est = estimate_depth(self.net, batch.images, batch.K, batch.cam_from_world, hyp)
         else:
-            from model.planesweep import PlaneSweepConfig, plane_sweep_depth
-            est = plane_sweep_depth(batch.images, batch.K, batch.cam_from_world, hyp, PlaneSweepConfig())
+            from model.planesweep import plane_sweep_depth
+            est = plane_sweep_depth(batch.images, batch.K, batch.cam_from_world, hyp,
+                                    self.config.planesweep)
         return (est.depth[0].float().cpu().numpy(), est.prob[0].float().cpu().numpy())
