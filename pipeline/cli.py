@@ -8,7 +8,7 @@ import logging
 import sys
 
 # Subcommand modules under pipeline.commands, in the order ``d2hc --help`` lists them.
-COMMANDS = ("info", "convert", "synth", "depth", "eval")
+COMMANDS = ("info", "convert", "synth", "depth", "eval", "train", "run", "status")
 
 
 def build_parser() -> argparse.ArgumentParser:

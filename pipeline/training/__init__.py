@@ -1,0 +1,1 @@
+"""Training DH-RMVSNet: samples from scenes with ground-truth depth, the loop, checkpoints."""

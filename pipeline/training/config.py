@@ -1,0 +1,76 @@
+"""Typed training configuration (presets: ``configs/train_*.yaml``)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+from model.config import ModelConfig
+from model.hypotheses import DepthSampling
+from pipeline.training.samples import SampleSpec
+
+
+@dataclass(frozen=True)
+class SynthData:
+    """Synthetic aerial scenes generated (once, cached) from consecutive seeds."""
+
+    first_seed: int = 1000
+    num_scenes: int = 40
+    """Scenes used for training; a new one is generated every ``new_scene_every_steps``."""
+    views_per_scene: int = 20
+    size: tuple[int, int] = (384, 288)
+    """(width, height) the scenes are rendered at."""
+    new_scene_every_steps: int = 100
+    initial_scenes: int = 4
+    config: str | None = None
+    """SynthConfig YAML (None: ``configs/synth_default.yaml``)."""
+
+
+@dataclass(frozen=True)
+class SceneFolders:
+    """Scenes on disk with ground truth (BlendedMVS, or DTU/MVSNet layout with depth maps)."""
+
+    roots: tuple[str, ...] = ()
+    """Scene folders, or parent folders listed by ``list_file``."""
+    list_file: str | None = None
+    """Text file of scene names (one per line) under each root, e.g. BlendedMVS's training_list.txt."""
+
+
+@dataclass(frozen=True)
+class Validation:
+    """Held-out scenes evaluated every epoch at the test setting."""
+
+    synth_seeds: tuple[int, ...] = (9000, 9001)
+    views_per_scene: int = 12
+    size: tuple[int, int] = (384, 288)
+    reference_views: int = 2
+    """Views evaluated per scene."""
+    depth: DepthSampling = field(default_factory=lambda: DepthSampling(128, "inverse_depth"))
+    num_source_views: int = 4
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything ``d2hc train`` needs."""
+
+    model: ModelConfig = field(default_factory=ModelConfig)
+    synth: SynthData | None = field(default_factory=SynthData)
+    folders: SceneFolders = field(default_factory=SceneFolders)
+    samples: SampleSpec = field(default_factory=SampleSpec)
+    depth: DepthSampling = field(default_factory=lambda: DepthSampling(64, "inverse_depth"))
+    validation: Validation = field(default_factory=Validation)
+    batch_size: int = 2
+    steps: int = 20000
+    learning_rate: float = 1e-3
+    lr_decay_per_epoch: float = 0.9
+    """Multiplied into the learning rate every epoch (paper: 0.9)."""
+    warmup_steps: int = 100
+    steps_per_epoch: int = 1000
+    grad_clip_norm: float = 5.0
+    precision: Literal["auto", "fp32", "bf16"] = "auto"
+    """auto = bf16 autocast on CPUs with AMX/AVX-512-bf16, AMP (fp16) on CUDA, else fp32."""
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    torch_threads: int = 0
+    seed: int = 0
+    checkpoint_every_steps: int = 200
+    log_every_steps: int = 10

@@ -1,0 +1,58 @@
+"""Where training scenes come from: a growing cache of synthetic scenes, plus scene folders."""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+from pathlib import Path
+
+from pipeline.readers import read_scene
+from pipeline.scene import Scene
+from pipeline.training.config import SceneFolders, SynthData
+
+log = logging.getLogger(__name__)
+
+
+def synth_scene(cache_dir: Path, seed: int, views: int, size: tuple[int, int],
+                config_path: str | None) -> Scene:
+    """The synthetic scene of ``seed`` under ``cache_dir`` (generated once, then reused)."""
+    from pipeline.synth import load_synth_config, synthesize_scene
+
+    folder = cache_dir / f"synth_{seed:06d}_{views}v_{size[0]}x{size[1]}"
+    done = folder / "synth_done.json"
+    if not done.is_file():
+        if folder.exists():
+            shutil.rmtree(folder)      # a half-written scene from an interrupted run
+        log.info("generating synthetic scene seed %d (%d views, %dx%d)", seed, views, *size)
+        tmp = folder.with_name(folder.name + ".partial")
+        if tmp.exists():
+            shutil.rmtree(tmp)
+        synthesize_scene(tmp, views, size=size, seed=seed, config=load_synth_config(config_path))
+        tmp.rename(folder)
+        done.write_text(json.dumps({"seed": seed, "views": views, "size": list(size)}))
+    return read_scene(folder)
+
+
+def folder_scenes(folders: SceneFolders) -> list[Scene]:
+    """Scenes listed in the config: each root, or each name of ``list_file`` under each root."""
+    scenes = []
+    for root in map(Path, folders.roots):
+        if folders.list_file:
+            listing = root / folders.list_file
+            if not listing.is_file():
+                raise FileNotFoundError(f"folders.list_file: {listing} does not exist")
+            names = [ln.strip() for ln in listing.read_text().splitlines() if ln.strip()]
+            scenes.extend(read_scene(root / name) for name in names)
+        else:
+            scenes.append(read_scene(root))
+    missing = [s.root for s in scenes if not any(v.depth_gt_path for v in s.views)]
+    if missing:
+        raise ValueError(f"training scenes without ground-truth depth: {missing[:3]}")
+    return scenes
+
+
+def synth_seeds(data: SynthData, step: int) -> list[int]:
+    """Seeds of the synthetic scenes in use at ``step`` (the pool grows during training)."""
+    count = min(data.num_scenes, data.initial_scenes + step // max(data.new_scene_every_steps, 1))
+    return [data.first_seed + k for k in range(count)]

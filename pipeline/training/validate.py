@@ -1,0 +1,68 @@
+"""Validation on held-out synthetic scenes at the test setting, and the training curve plot."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from fusion.metrics import depth_metrics
+from model.inference import estimate_depth
+from pipeline.image_io import read_depth_gt
+from pipeline.inference import view_batch
+from pipeline.training.config import TrainConfig
+from pipeline.training.data import synth_scene
+
+
+def validate(net, config: TrainConfig, cache_dir: Path, device: torch.device) -> dict[str, float]:
+    """Depth metrics (before filtering) over ``reference_views`` views of each held-out scene.
+
+    Views are spread evenly over each scene; GT-valid pixels of all views are pooled.
+    """
+    val = config.validation
+    preds, gts = [], []
+    for seed in val.synth_seeds:
+        scene = synth_scene(cache_dir, seed, val.views_per_scene, val.size, config.synth.config
+                            if config.synth else None)
+        picks = np.linspace(0, len(scene) - 1, val.reference_views).round().astype(int)
+        for index in picks:
+            batch = view_batch(scene, int(index), val.num_source_views, device)
+            hyp = val.depth.hypotheses(batch.depth_min, batch.depth_max).float()
+            est = estimate_depth(net, batch.images.float(), batch.K, batch.cam_from_world, hyp)
+            preds.append(est.depth[0].cpu().numpy())
+            gts.append(read_depth_gt(scene.views[int(index)]))
+    metrics = depth_metrics(np.concatenate([p.ravel() for p in preds]),
+                            np.concatenate([g.ravel() for g in gts]))
+    return {k: float(v) for k, v in metrics.items() if k.startswith(("abs_rel", "within"))}
+
+
+def plot_curves(history: dict, path: Path) -> None:
+    """Loss and bin accuracy per logged step, validation share within 1% per epoch -> PNG."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    train, val = history["train"], history["val"]
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    if train:
+        steps = [e["step"] for e in train]
+        axes[0].plot(steps, [e["loss"] for e in train], lw=0.8, label="cross-entropy")
+        axes[0].set_xlabel("step")
+        axes[0].set_ylabel("training loss")
+        twin = axes[0].twinx()
+        twin.plot(steps, [e["bin_accuracy"] for e in train], lw=0.8, color="tab:orange", label="bin accuracy")
+        twin.set_ylabel("bin accuracy")
+    if val:
+        steps = [e["step"] for e in val]
+        for key in ("within_0.5pct", "within_1pct", "within_2pct"):
+            axes[1].plot(steps, [e[key] for e in val], marker="o", label=key.replace("_", " "))
+        axes[1].set_xlabel("step")
+        axes[1].set_ylabel("share of valid pixels (held-out scenes)")
+        axes[1].set_ylim(0, 1)
+        axes[1].legend()
+    fig.tight_layout()
+    tmp = path.with_name(path.name + ".tmp.png")
+    fig.savefig(tmp, dpi=90)
+    plt.close(fig)
+    tmp.replace(path)

@@ -1,0 +1,102 @@
+"""Training: a 2-step smoke run through the CLI, exact resume, and sample geometry."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from configs import preset_path
+from configs.loader import apply_overrides, load_yaml
+from pipeline.checkpoints import load_model, read_checkpoint
+from pipeline.cli import main
+from pipeline.readers import read_scene
+from pipeline.synth import synthesize_scene
+from pipeline.training.config import TrainConfig
+from pipeline.training.loop import train
+from pipeline.training.samples import SampleSpec, SceneSamples, _source_window
+
+TINY = [
+    "synth.views_per_scene=6", "synth.size=[96, 72]", "synth.initial_scenes=1", "synth.num_scenes=1",
+    "samples.crop_size=[48, 32]", "depth.num_depths=8", "batch_size=2", "steps_per_epoch=2",
+    "validation.synth_seeds=[9100]", "validation.views_per_scene=5", "validation.size=[96, 72]",
+    "validation.reference_views=1", "validation.depth.num_depths=8", "validation.num_source_views=2",
+    "checkpoint_every_steps=1", "log_every_steps=1", "warmup_steps=1",
+]
+
+
+def _tiny_config(*extra):
+    config = load_yaml(TrainConfig, preset_path("train_aerial"))
+    return apply_overrides(config, TINY + list(extra))
+
+
+def test_two_step_training_smoke_run_writes_checkpoint_curve_and_usable_model(tmp_path, capsys):
+    args = ["train", "--config", str(preset_path("train_aerial")), "--out", str(tmp_path / "run"),
+            "--steps", "2"]
+    for item in TINY:
+        args += ["--set", item]
+    assert main(args) == 0
+    assert "trained to step 2" in capsys.readouterr().out
+    assert (tmp_path / "run" / "curve.png").stat().st_size > 0
+    history = json.loads(read_checkpoint(tmp_path / "run" / "last.pt")["extra"]["history"])
+    assert len(history["train"]) == 2 and np.isfinite(history["train"][-1]["loss"])
+    assert 0.0 <= history["val"][-1]["within_1pct"] <= 1.0
+    net, meta = load_model(tmp_path / "run" / "last.pt")
+    assert meta["steps"] == 2 and net.regularizer.cost_skip is not None
+
+
+def test_resume_continues_exactly(tmp_path):
+    config = _tiny_config("precision=fp32", "steps=3", "steps_per_epoch=100")
+    cache = tmp_path / "scene_cache"
+    train(config, tmp_path / "straight")
+    train(config, tmp_path / "split", max_steps=2)
+    (tmp_path / "split2").mkdir()
+    (tmp_path / "split2" / "last.pt").write_bytes((tmp_path / "split" / "last.pt").read_bytes())
+    train(config, tmp_path / "split2", resume=True)
+    assert cache.is_dir()
+    a = read_checkpoint(tmp_path / "straight" / "last.pt")
+    b = read_checkpoint(tmp_path / "split2" / "last.pt")
+    assert b["extra"]["step"] == 3
+    for key, value in a["state_dict"].items():
+        assert torch.allclose(value, b["state_dict"][key], atol=1e-6), key
+
+
+def test_resume_without_checkpoint_is_a_clear_error(tmp_path):
+    with pytest.raises(FileNotFoundError, match="last.pt"):
+        train(_tiny_config(), tmp_path / "nothing", resume=True)
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    root = tmp_path_factory.mktemp("synth") / "scene"
+    synthesize_scene(root, 6, size=(96, 72), seed=3)
+    return read_scene(root)
+
+
+def test_sample_shapes_and_ranges(scene):
+    spec = SampleSpec(crop_size=(48, 32), num_views=3, photometric_jitter=0.0)
+    s = SceneSamples(scene, spec).draw(np.random.default_rng(0))
+    assert s.images.shape == (3, 3, 32, 48) and s.gt_depth.shape == (32, 48)
+    valid = s.gt_depth[s.gt_depth > 0]
+    assert valid.size and s.depth_min < valid.min() and valid.max() < s.depth_max
+
+
+def test_source_window_contains_the_projected_crop_centre(scene):
+    w, h = 48, 32
+    ref = scene.views[0]
+    depth = 0.5 * (ref.depth_min + ref.depth_max)
+    checked = 0
+    for x0, y0 in [(0, 0), (24, 20), (48, 40)]:
+        centre = np.array([x0 + (w - 1) / 2, y0 + (h - 1) / 2, 1.0])
+        world = ref.world_from_cam[:3, :3] @ (np.linalg.solve(ref.K, centre) * depth) + ref.world_from_cam[:3, 3]
+        for j, _ in ref.neighbors[:3]:
+            src = scene.views[j]
+            p = src.K @ (src.cam_from_world[:3, :3] @ world + src.cam_from_world[:3, 3])
+            u, v = p[:2] / p[2]
+            if not (0 <= u <= src.width - 1 and 0 <= v <= src.height - 1):
+                continue
+            sx, sy = _source_window(ref, src, x0, y0, w, h, depth)
+            assert 0 <= sx <= src.width - w and 0 <= sy <= src.height - h
+            assert sx - 0.5 <= u <= sx + w - 0.5 and sy - 0.5 <= v <= sy + h - 0.5
+            checked += 1
+    assert checked >= 3
