@@ -82,6 +82,7 @@ class DepthInferencer:
         threads = config.torch_threads or os.cpu_count() or 1
         if self.device.type == "cpu" and torch.get_num_threads() != threads:
             torch.set_num_threads(threads)
+        torch.set_flush_denormal(True)   # denormals make CPU kernels many times slower
         if config.estimator == "network":
             path = checkpoint_path(config)
             self.net, self.metadata = load_model(path, self.device)

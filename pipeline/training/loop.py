@@ -93,6 +93,9 @@ def train(config: TrainConfig, out_dir: Path, resume: bool = False, max_steps: i
     device = device or resolve_device(config.device)
     if config.torch_threads:
         torch.set_num_threads(config.torch_threads)
+    # Gradients of saturated LSTM gates underflow into denormals, which run 5-30x slower on
+    # x86 CPUs (measured: 3.9 s/step flushed vs 12-136 s/step not). Flush them to zero.
+    torch.set_flush_denormal(True)
     torch.manual_seed(config.seed)
     net = DHRMVSNet(config.model).to(device)
     optimizer = torch.optim.Adam(net.parameters(), lr=config.learning_rate)
