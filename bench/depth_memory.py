@@ -82,6 +82,7 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
+    torch.set_flush_denormal(True)
     torch.manual_seed(0)
     net = DHRMVSNet(ModelConfig()).to(device).eval()
     print(f"device {device}, torch threads {torch.get_num_threads()}, views {args.views}, "

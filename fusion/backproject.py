@@ -17,6 +17,7 @@ import torch
 
 from fusion.consistency import FilterResult
 from fusion.normals import normals_from_depth
+from fusion.reprojection import as_float64, has_depth, pixel_coordinates
 
 
 @dataclass(frozen=True)
@@ -40,15 +41,6 @@ class ViewPoints:
         return int(self.points.shape[0])
 
 
-def _camera(array, name: str, shape: tuple[int, int], device) -> torch.Tensor:
-    """A float64 camera tensor on ``device`` from numpy or torch, shape-checked."""
-    out = torch.as_tensor(np.asarray(array.detach().cpu() if isinstance(array, torch.Tensor)
-                                     else array, dtype=np.float64), device=device)
-    if tuple(out.shape) != shape:
-        raise ValueError(f"{name} must have shape {shape}, got {tuple(out.shape)}")
-    return out
-
-
 def backproject(depth: torch.Tensor, mask: torch.Tensor | None, K, cam_from_world,
                 colors: torch.Tensor | None = None):
     """World points of the pixels in ``mask`` (all pixels with depth when None).
@@ -60,7 +52,7 @@ def backproject(depth: torch.Tensor, mask: torch.Tensor | None, K, cam_from_worl
     if depth.ndim != 2:
         raise ValueError(f"depth must be (H, W), got shape {tuple(depth.shape)}")
     height, width = depth.shape
-    keep = torch.isfinite(depth) & (depth > 0)
+    keep = has_depth(depth)
     if mask is not None:
         if mask.shape != depth.shape:
             raise ValueError(f"mask must match depth's shape {(height, width)}, "
@@ -68,17 +60,21 @@ def backproject(depth: torch.Tensor, mask: torch.Tensor | None, K, cam_from_worl
         keep &= mask.to(torch.bool)
     if colors is not None and tuple(colors.shape) != (height, width, 3):
         raise ValueError(f"colors must be ({height}, {width}, 3), got {tuple(colors.shape)}")
-    pixel_index = torch.nonzero(keep.reshape(-1), as_tuple=False)[:, 0]
-    K64 = _camera(K, "K", (3, 3), depth.device)
-    T64 = _camera(cam_from_world, "cam_from_world", (4, 4), depth.device)
-    xs = (pixel_index % width).to(torch.float64)
-    ys = (pixel_index // width).to(torch.float64)
-    d = depth.reshape(-1)[pixel_index].to(torch.float64)
-    rays = torch.linalg.solve(K64, torch.stack([xs, ys, torch.ones_like(xs)]))   # (3, P)
-    cam_points = rays * d
-    R, t = T64[:3, :3], T64[:3, 3:4]
-    world = (R.T @ (cam_points - t)).T.contiguous()
-    point_colors = None if colors is None else colors.reshape(-1, 3)[pixel_index]
+    pixel_index = torch.nonzero(keep.reshape(-1))[:, 0]
+    K64 = as_float64(K, "K", (3, 3))
+    T64 = as_float64(cam_from_world, "cam_from_world", (4, 4))
+    # world = d * (R^T K^-1) (x, y, 1) + centre, one coordinate at a time (a 3-wide matrix
+    # product is 3x slower on the CPU).
+    world_from_pixel = T64[:3, :3].T @ np.linalg.inv(K64)
+    centre = -T64[:3, :3].T @ T64[:3, 3]
+    d = depth.reshape(-1).index_select(0, pixel_index).to(torch.float64)
+    xs, ys = pixel_coordinates(height, width, torch.float64, depth.device)
+    dx, dy = xs.index_select(0, pixel_index).mul_(d), ys.index_select(0, pixel_index).mul_(d)
+    world = torch.stack([(dx * a).add_(dy, alpha=b).add_(d, alpha=c).add_(o)
+                         for (a, b, c), o in zip(world_from_pixel.tolist(), centre.tolist())],
+                        dim=1)
+    point_colors = (None if colors is None
+                    else colors.reshape(-1, 3).index_select(0, pixel_index))
     return world, point_colors, pixel_index
 
 
@@ -94,11 +90,13 @@ def view_points(result: FilterResult, K, cam_from_world, colors: torch.Tensor | 
     normals = None
     if with_normals:
         cam_normals = normals_from_depth(result.fused_depth, K).reshape(-1, 3)[pixel_index]
-        R = _camera(cam_from_world, "cam_from_world", (4, 4), points.device)[:3, :3]
+        R = torch.as_tensor(as_float64(cam_from_world, "cam_from_world", (4, 4))[:3, :3],
+                            device=points.device)
         normals = (cam_normals.to(torch.float64) @ R).to(torch.float32)   # R^T n per row
     return ViewPoints(points=points, colors=point_colors, normals=normals,
-                      c_geo=result.c_geo.reshape(-1)[pixel_index].to(torch.float32),
-                      num_consistent=result.num_consistent.reshape(-1)[pixel_index],
+                      c_geo=result.c_geo.reshape(-1).index_select(0, pixel_index).float(),
+                      num_consistent=result.num_consistent.reshape(-1).index_select(
+                          0, pixel_index),
                       pixel_index=pixel_index,
                       view_index=torch.full_like(pixel_index, view_index, dtype=torch.int32))
 

@@ -8,6 +8,15 @@ Three checks, each combined with the probability threshold ``prob_thresh`` (phi)
     ``c_ij >= dynamic_min_view_consistency``, by default e^-1, i.e. ``xi_p + lambda * xi_d <= 1``.
     A kept pixel may thus have no consistent neighbour (many weak ones summing to tau); its fused
     depth is then its own.
+    With ``dynamic_tau_scaling = "in_frame"`` tau is read as the sum meant for all N neighbours
+    checked seeing the point: a pixel whose 3D point lies inside the images of only m of them
+    (in front of the camera, where the sampler can read the map, whatever the depth there)
+    needs ``C_geo >= tau * max(m, 1) / N``, i.e. the same mean c_ij per neighbour that could
+    see it. The paper's rule assumes every neighbour can see the point (DTU, Tanks and Temples:
+    neighbours around an object); in an aerial block a pixel lies inside half of its 10
+    neighbours' images on average and near the block's edge inside 2 or 3, where C_geo cannot
+    reach 1.8 with realistic depth noise (c_ij ~ 0.4 at 0.3 % noise). Occlusion, missing
+    depth and outliers in a neighbour do not lower the threshold.
 ``levels`` (the authors' released variant): level i (2..levels_max) passes neighbour j when
     ``xi_p < i * levels_pixel_step_px`` and ``xi_d < i * levels_rel_depth_step``; keep a pixel
     when for some i at least i neighbours pass level i. Consistent neighbours are those passing
@@ -17,8 +26,10 @@ Three checks, each combined with the probability threshold ``prob_thresh`` (phi)
 
 For every check the fused depth of a kept pixel is the mean of its own depth and its consistent
 neighbours' reprojected depths, and ``c_geo`` (with ``dynamic_lambda``) is reported as a
-confidence. Source maps are used as given: blank out their low-probability pixels (depth 0)
-before calling to exclude them.
+confidence. Only candidate pixels (with depth and probability >= phi) are checked, as a
+compacted set, one neighbour at a time (``fusion.reprojection``); c_ij below e^-80 count as 0.
+Source maps are used as given: blank out their low-probability pixels (depth 0) before calling
+to exclude them.
 """
 
 from __future__ import annotations
@@ -29,7 +40,11 @@ from typing import Literal
 
 import torch
 
-from fusion.reprojection import Reprojection, has_depth, reproject
+from fusion.reprojection import Neighbours, Pixels, check_inputs, has_depth, step
+
+# exp(-cost) is evaluated for cost <= this only (larger costs give c_ij = 0): keeps c_ij out of
+# the subnormal range, where the CPU's float arithmetic is ~50x slower.
+MAX_COST = 80.0
 
 
 @dataclass(frozen=True)
@@ -46,6 +61,9 @@ class FilterConfig:
     """Keep a pixel when C_geo = sum_j c_ij reaches this (tau)."""
     dynamic_min_view_consistency: float = math.exp(-1.0)
     """c_ij from which a neighbour counts as consistent (enters the fused depth)."""
+    dynamic_tau_scaling: Literal["none", "in_frame"] = "none"
+    """none: keep when C_geo >= tau (the paper). in_frame: a pixel inside the images of only m
+    of the N neighbours checked needs tau * max(m, 1) / N (module doc)."""
     levels_max: int = 10
     """Levels 2..levels_max of the released check."""
     levels_pixel_step_px: float = 0.25
@@ -58,14 +76,20 @@ class FilterConfig:
     """Fixed check: relative depth error below this."""
     fixed_min_views: int = 3
     """Fixed check: keep pixels consistent in at least this many neighbours."""
+    sampling: Literal["nearest", "bilinear"] = "bilinear"
+    """How a neighbour's depth is read at a reprojected point: the nearest pixel, or bilinear
+    over the surrounding pixels on the point's surface (``fusion.reprojection``)."""
     sample_surface_rel_depth: float = 0.01
-    """Sampling a neighbour's depth mixes only pixels within this relative depth of each other
-    (``fusion.reprojection``): keeps depth edges and outlier pixels from blending in."""
+    """Bilinear sampling uses only the pixels within this relative depth of the point's own
+    depth in that neighbour: keeps depth edges and outlier pixels from blending in."""
 
     def __post_init__(self) -> None:
-        if self.check not in ("dynamic", "levels", "fixed"):
-            raise ValueError(f"FilterConfig.check must be 'dynamic', 'levels' or 'fixed', "
-                             f"got {self.check!r}")
+        for name, choices in (("check", ("dynamic", "levels", "fixed")),
+                              ("dynamic_tau_scaling", ("none", "in_frame")),
+                              ("sampling", ("nearest", "bilinear"))):
+            if getattr(self, name) not in choices:
+                raise ValueError(f"FilterConfig.{name} must be one of {choices}, "
+                                 f"got {getattr(self, name)!r}")
         for name in ("dynamic_lambda", "dynamic_tau", "levels_pixel_step_px",
                      "levels_rel_depth_step", "fixed_pixel_thresh_px", "fixed_rel_depth_thresh",
                      "sample_surface_rel_depth"):
@@ -81,6 +105,11 @@ class FilterConfig:
         if self.fixed_min_views < 1:
             raise ValueError(
                 f"FilterConfig.fixed_min_views must be >= 1, got {self.fixed_min_views}")
+
+    @property
+    def counts_in_frame(self) -> bool:
+        """Whether the check needs the number of neighbours each point lies inside."""
+        return self.check == "dynamic" and self.dynamic_tau_scaling == "in_frame"
 
 
 @dataclass(frozen=True)
@@ -103,8 +132,9 @@ class FilterResult:
     Fields:
         mask: bool, pixels kept (depth, probability and multi-view check all pass).
         fused_depth: mean of own and consistent reprojected depths where kept, 0 elsewhere.
-        c_geo: sum over neighbours of c_ij, every pixel (0 without depth).
-        num_consistent: int32 number of consistent neighbours, every pixel.
+        c_geo: sum over neighbours of c_ij at the candidate pixels (depth and probability
+            >= phi), 0 elsewhere.
+        num_consistent: int32 number of consistent neighbours at the candidate pixels, else 0.
     """
 
     mask: torch.Tensor
@@ -113,39 +143,95 @@ class FilterResult:
     num_consistent: torch.Tensor
 
 
+class Tally:
+    """Running per-pixel sums of a check over neighbours, fed a block of neighbours at a time.
+
+    ``like``: a tensor of the per-pixel shape, dtype and device (any shape S);
+    ``num_neighbors``: N, how many neighbours will be added in all. ``add`` takes (G, *S) errors
+    of G neighbours (+inf, or >= 1e6, where a neighbour gives no reprojection) and returns
+    their consistency, (G, *S) of 1.0 / 0.0.
+    """
+
+    def __init__(self, config: FilterConfig, like: torch.Tensor, num_neighbors: int):
+        self.config = config
+        self.num_neighbors = num_neighbors
+        self.c_geo = torch.zeros_like(like)
+        self.num_consistent = torch.zeros_like(like)
+        self.depth_sum = torch.zeros_like(like)
+        self.num_in_frame = torch.zeros_like(like) if config.counts_in_frame else None
+        if config.check == "levels":
+            self.levels = torch.arange(2, config.levels_max + 1, dtype=like.dtype,
+                                       device=like.device).reshape(-1, 1, *[1] * like.ndim)
+            self.level_counts = torch.zeros((len(self.levels), *like.shape), dtype=like.dtype,
+                                            device=like.device)
+
+    def add(self, reproj_error_px: torch.Tensor, rel_depth_error: torch.Tensor,
+            reprojected_depth: torch.Tensor | None = None, in_frame: torch.Tensor | None = None,
+            at: slice = slice(None)) -> torch.Tensor:
+        """Add G neighbours' (G, *S') errors of the pixels ``at`` (a slice of the first axis,
+        S' its shape; all pixels by default)."""
+        config = self.config
+        cost = torch.add(reproj_error_px, rel_depth_error, alpha=config.dynamic_lambda)
+        c_ij = cost.clamp_(max=MAX_COST).neg_().exp_().sub_(math.exp(-MAX_COST)).clamp_(min=0)
+        self.c_geo[at] += _over_block(c_ij)
+        if config.check == "dynamic":   # c_ij >= floor
+            consistent = torch.rsub(step(torch.rsub(c_ij, config.dynamic_min_view_consistency)), 1)
+        elif config.check == "levels":  # level i passes when ratio < i
+            ratio = torch.maximum(reproj_error_px / config.levels_pixel_step_px,
+                                  rel_depth_error / config.levels_rel_depth_step)
+            self.level_counts[:, at] += step(self.levels - ratio).sum(dim=1)
+            consistent = step(torch.rsub(ratio, float(config.levels_max)))
+        else:
+            ratio = torch.maximum(reproj_error_px / config.fixed_pixel_thresh_px,
+                                  rel_depth_error / config.fixed_rel_depth_thresh)
+            consistent = step(torch.rsub(ratio, 1.0))
+        self.num_consistent[at] += _over_block(consistent)
+        if reprojected_depth is not None and consistent.shape[0] == 1:
+            self.depth_sum[at].addcmul_(consistent[0], reprojected_depth[0])
+        elif reprojected_depth is not None:
+            self.depth_sum[at] += (consistent * reprojected_depth).sum(dim=0)
+        if self.num_in_frame is not None:
+            if in_frame is None:
+                raise ValueError("dynamic_tau_scaling = 'in_frame' needs in_frame")
+            self.num_in_frame[at] += _over_block(in_frame)
+        return consistent
+
+    def passes(self) -> torch.Tensor:
+        """Bool, the multi-view rule of ``config.check`` on the sums so far."""
+        config = self.config
+        if config.check == "dynamic":
+            tau = config.dynamic_tau
+            if self.num_in_frame is not None:   # tau * max(m, 1) / N
+                n = max(self.num_neighbors, 1)
+                return self.c_geo >= self.num_in_frame.clamp(1, n) * (tau / n)
+            return self.c_geo >= tau
+        if config.check == "levels":
+            return (self.level_counts >= self.levels[:, 0]).any(dim=0)
+        return self.num_consistent >= config.fixed_min_views
+
+
+def _over_block(values: torch.Tensor) -> torch.Tensor:
+    """Sum of (G, ...) over its block of neighbours."""
+    return values[0] if values.shape[0] == 1 else values.sum(dim=0)
+
+
 def check_consistency(reproj_error_px: torch.Tensor, rel_depth_error: torch.Tensor,
-                      config: FilterConfig) -> Consistency:
-    """Apply ``config.check`` to (N, H, W) errors (+inf where a neighbour gives nothing)."""
+                      config: FilterConfig, in_frame: torch.Tensor | None = None) -> Consistency:
+    """Apply ``config.check`` to (N, H, W) errors (+inf where a neighbour gives nothing).
+
+    ``in_frame`` (N, H, W) bool: whether each pixel's point lies inside each neighbour's image;
+    needed when ``config.dynamic_tau_scaling`` is ``in_frame``.
+    """
     if reproj_error_px.shape != rel_depth_error.shape or reproj_error_px.ndim != 3:
         raise ValueError("errors must both be (N, H, W), got "
                          f"{tuple(reproj_error_px.shape)} and {tuple(rel_depth_error.shape)}")
-    c_ij = torch.exp(-(reproj_error_px + config.dynamic_lambda * rel_depth_error))
-    c_ij = torch.nan_to_num(c_ij, nan=0.0)
-    c_geo = c_ij.sum(dim=0)
-    if config.check == "dynamic":
-        passes = c_geo >= config.dynamic_tau
-        consistent = c_ij >= config.dynamic_min_view_consistency
-    elif config.check == "levels":
-        passes = torch.zeros_like(c_geo, dtype=torch.bool)
-        for level in range(2, config.levels_max + 1):
-            at_level = ((reproj_error_px < level * config.levels_pixel_step_px)
-                        & (rel_depth_error < level * config.levels_rel_depth_step))
-            passes |= at_level.sum(dim=0) >= level
-        consistent = at_level
-    else:
-        consistent = ((reproj_error_px < config.fixed_pixel_thresh_px)
-                      & (rel_depth_error < config.fixed_rel_depth_thresh))
-        passes = consistent.sum(dim=0) >= config.fixed_min_views
-    return Consistency(passes=passes, consistent=consistent, c_geo=c_geo)
-
-
-def fuse_depth(ref_depth: torch.Tensor, reprojection: Reprojection,
-               consistent: torch.Tensor) -> torch.Tensor:
-    """(H, W) mean of ``ref_depth`` and the reprojected depths of the ``consistent`` neighbours."""
-    used = consistent & reprojection.valid
-    total = ref_depth + torch.where(used, reprojection.reprojected_depth,
-                                    torch.zeros_like(reprojection.reprojected_depth)).sum(dim=0)
-    return total / (1 + used.sum(dim=0)).to(ref_depth.dtype)
+    if config.counts_in_frame and (in_frame is None or in_frame.shape != reproj_error_px.shape):
+        raise ValueError("check_consistency: dynamic_tau_scaling = 'in_frame' needs in_frame of "
+                         f"the errors' shape {tuple(reproj_error_px.shape)}")
+    tally = Tally(config, reproj_error_px[0], num_neighbors=reproj_error_px.shape[0])
+    consistent = tally.add(reproj_error_px, rel_depth_error,
+                           in_frame=None if in_frame is None else in_frame.to(tally.c_geo.dtype))
+    return Consistency(passes=tally.passes(), consistent=consistent > 0, c_geo=tally.c_geo)
 
 
 def filter_depth(ref_depth: torch.Tensor, ref_prob: torch.Tensor | None, ref_K, ref_cam_from_world,
@@ -158,19 +244,30 @@ def filter_depth(ref_depth: torch.Tensor, ref_prob: torch.Tensor | None, ref_K, 
     ``fusion.reprojection.stack_depth_maps``), ``src_K`` (N, 3, 3), ``src_cam_from_world``
     (N, 4, 4). Cameras may be numpy or torch; tensors come back on the depth's device and dtype.
     """
+    check_inputs(ref_depth, src_depths)
     if ref_prob is not None and ref_prob.shape != ref_depth.shape:
         raise ValueError(f"ref_prob must match ref_depth's shape {tuple(ref_depth.shape)}, "
                          f"got {tuple(ref_prob.shape)}")
-    reprojection = reproject(ref_depth, ref_K, ref_cam_from_world, src_depths, src_K,
-                             src_cam_from_world, config.sample_surface_rel_depth)
-    result = check_consistency(reprojection.reproj_error_px, reprojection.rel_depth_error, config)
-    mask = result.passes & has_depth(ref_depth)
+    neighbours = Neighbours(src_depths, ref_K, ref_cam_from_world, src_K, src_cam_from_world)
+    candidate = has_depth(ref_depth)
     if ref_prob is not None:
-        mask &= ref_prob >= config.prob_thresh
-    consistent = result.consistent & reprojection.valid
-    fused = fuse_depth(torch.where(mask, ref_depth, torch.zeros_like(ref_depth)), reprojection,
-                       consistent & mask)
-    return FilterResult(mask=mask,
-                        fused_depth=torch.where(mask, fused, torch.zeros_like(fused)),
-                        c_geo=result.c_geo,
-                        num_consistent=consistent.sum(dim=0).to(torch.int32))
+        candidate &= ref_prob >= config.prob_thresh
+    pixels = Pixels.of(ref_depth, candidate)
+    tally = Tally(config, pixels.depth, num_neighbors=len(neighbours))
+    for at, part in pixels.chunks():
+        for block in neighbours.blocks(len(part)):
+            pair = neighbours.reproject(part, block, config.sampling,
+                                        config.sample_surface_rel_depth,
+                                        with_in_frame=config.counts_in_frame)
+            tally.add(pair.reproj_error_px, pair.rel_depth_error, pair.reprojected_depth,
+                      pair.in_frame, at=at)
+    keep = tally.passes()
+    fused = (tally.depth_sum + pixels.depth).div_(tally.num_consistent + 1).mul_(keep)
+
+    def scatter(values: torch.Tensor) -> torch.Tensor:   # pixels are in row-major order
+        out = torch.zeros(ref_depth.shape, dtype=values.dtype, device=values.device)
+        return out.masked_scatter_(candidate, values)
+
+    return FilterResult(mask=scatter(keep), fused_depth=scatter(fused),
+                        c_geo=scatter(tally.c_geo),
+                        num_consistent=scatter(tally.num_consistent.to(torch.int32)))

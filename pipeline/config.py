@@ -6,7 +6,7 @@ whose results it would change:
 
     config/infer   scene, model (less model.checkpoint, model.device, model.torch_threads: the
                    checkpoint's bytes have their own fingerprint; device and threads do not
-                   change what is computed)
+                   change what is computed; less model.planesweep unless it is the estimator)
     config/filter  filter, ground (view bounds are recorded in the ground frame)
     config/tile    tile
     config/fuse    fuse
@@ -64,11 +64,11 @@ class FilterSection(FilterConfig):
     """Consistency filtering of each view against its neighbours (the filter stage).
 
     Every field of ``fusion.consistency.FilterConfig`` (check, prob_thresh, dynamic_lambda,
-    dynamic_tau, ...) plus how the neighbours are chosen and prepared.
+    dynamic_tau, ...) plus which neighbours' maps the stage reads and how it prepares them.
     """
 
     num_neighbors: int = 10
-    """Neighbours (best-ranked in the pair list) each view is checked against."""
+    """Neighbours (best-ranked first in the pair list) each view is checked against."""
     mask_sources_by_prob: bool = True
     """Blank the neighbours' pixels whose probability is below prob_thresh before checking."""
 
@@ -219,6 +219,8 @@ def stage_config(config: RunConfig, name: str) -> dict:
         values = to_dict(getattr(config, section))
         for skipped in _UNFINGERPRINTED.get(section, ()):
             values.pop(skipped)
+        if section == "model" and config.model.estimator != "planesweep":
+            values.pop("planesweep")   # settings of an estimator that does not run
         out[section] = values
     return out
 

@@ -383,6 +383,18 @@ class RunStore:
         _write_json_atomic(marker, _json_ready(record, f"done marker {marker}"))
         self._marker("failures", stage, key).unlink(missing_ok=True)
 
+    def done_record(self, stage: str, key) -> dict | None:
+        """The JSON of ``key``'s done marker (with the ``info`` given to ``mark_done``), or None."""
+        try:
+            return json.loads(self._marker("done", stage, key).read_text())
+        except FileNotFoundError:
+            return None
+
+    def forget(self, stage: str, key) -> None:
+        """Drop ``key``'s done marker and failure record, so it is redone (driver only)."""
+        self._marker("done", stage, key).unlink(missing_ok=True)
+        self._marker("failures", stage, key).unlink(missing_ok=True)
+
     def mark_failed(self, stage: str, key, error: BaseException | str,
                     label: str | None = None) -> None:
         """Record that ``key`` failed with ``error`` (kept for ``d2hc status``); it is not done."""

@@ -1,0 +1,139 @@
+# Defaults of `d2hc run` (pipeline/config.py, RunConfig): every field, one comment each.
+# Pass a partial copy with --config FILE, or single values with --set section.key=value.
+# Unknown keys are an error. Changing a value of scene, model, filter, ground, tile, fuse or
+# merge changes that stage's fingerprint: resuming an earlier run then needs --restart-from.
+
+scene:
+  # Longest image side the network sees (resize, then crop); null = the files' size.
+  max_size_px: null
+  # Width and height are cropped to multiples of this (the network needs 4).
+  size_multiple: 4
+
+model:
+  # network (DH-RMVSNet) or planesweep (classical ZNCC plane sweep, needs no weights).
+  estimator: network
+  # Weights file (ours or the authors' released layout); null = model/weights/d2hc_aerial.pt.
+  checkpoint: null
+  depth:
+    # Number of depth hypotheses D per view.
+    num_depths: 128
+    # depth (uniform steps in depth) or inverse_depth (uniform in 1/depth, the paper's test setting).
+    spacing: inverse_depth
+  # Source views per reference view (its best-ranked neighbours in the pair list).
+  num_source_views: 4
+  # auto (CUDA when present), cpu or cuda.
+  device: auto
+  # torch intra-op threads per process; 0 = the cores of the worker (all cores outside Dask).
+  torch_threads: 0
+  # Plane-sweep estimator (model/planesweep.py; used when estimator = planesweep).
+  planesweep:
+    # Side of the square matching window in pixels (odd).
+    window_px: 7
+    # Combine source-view scores by their mean, or by the mean of the best_k best.
+    aggregation: best_k
+    # Views kept by aggregation = best_k (all usable views when fewer).
+    best_k: 2
+    # Match Rec. 601 luma (true) or RGB pooled (false).
+    grayscale: true
+    # Share of the window that must land inside a source view for it to vote.
+    min_inside_fraction: 1.0
+    # Windows whose intensity std is below this (in units of the image std) score 0.
+    min_window_std: 0.01
+    # Softmax temperature on the aggregated ZNCC (in [-1, 1]).
+    temperature: 0.05
+    # winner (softmax probability of the winning hypothesis) or shift (mass within a pixel radius).
+    confidence: shift
+    # Radius (source pixels) of confidence = shift.
+    confidence_radius_px: 1.0
+    # Hypotheses on each side of the winner confidence = shift looks at, at most.
+    confidence_max_steps: 8
+    # none (winner-take-all depth) or parabola (sub-plane depth from the scores around the winner).
+    refinement: none
+
+filter:
+  # Multi-view consistency check: dynamic (the paper), levels (the authors' code) or fixed.
+  check: dynamic
+  # Drop pixels whose probability is below this (phi).
+  prob_thresh: 0.4
+  # Weight of the relative depth error against the pixel error in c_ij (lambda).
+  dynamic_lambda: 200.0
+  # Keep a pixel when C_geo = sum_j c_ij reaches this (tau).
+  dynamic_tau: 1.8
+  # c_ij from which a neighbour counts as consistent (e^-1).
+  dynamic_min_view_consistency: 0.36787944117144233
+  # none: keep when C_geo >= tau (the paper); in_frame: a pixel inside the images of only m of
+  # the N neighbours checked needs tau * max(m, 1) / N.
+  dynamic_tau_scaling: none
+  # Levels 2..levels_max of the released check.
+  levels_max: 10
+  # Level i allows a reprojection error below i times this many pixels.
+  levels_pixel_step_px: 0.25
+  # Level i allows a relative depth error below i times this (1/1300).
+  levels_rel_depth_step: 0.0007692307692307692
+  # Fixed check: reprojection error below this many pixels.
+  fixed_pixel_thresh_px: 1.0
+  # Fixed check: relative depth error below this.
+  fixed_rel_depth_thresh: 0.01
+  # Fixed check: keep pixels consistent in at least this many neighbours.
+  fixed_min_views: 3
+  # Read a neighbour's depth at a reprojected point from the nearest pixel, or bilinear.
+  sampling: bilinear
+  # Bilinear sampling uses only the pixels within this relative depth of the point's own depth.
+  sample_surface_rel_depth: 0.01
+  # Neighbours (best-ranked first in the pair list) each view is checked against.
+  num_neighbors: 10
+  # Blank the neighbours' pixels whose probability is below prob_thresh before checking.
+  mask_sources_by_prob: true
+
+ground:
+  # Up axis of the ground frame: auto (plane through the camera centres), view_direction or image_up.
+  up_method: auto
+
+tile:
+  # Tile side chosen so a tile's core holds about this many points (bounds fuse memory).
+  target_points_per_tile: 2000000
+  # Tile side in scene units; when set it replaces target_points_per_tile.
+  tile_size_m: null
+  # Views whose points come within this distance of a tile's core are read by that tile.
+  halo_m: 0.0
+
+fuse:
+  # Average the points in cubes of this side (grid fixed in the ground frame); null = keep all.
+  voxel_size_m: null
+  # Per-point RGB from the images.
+  colors: true
+  # Per-point normals from the fused depth maps.
+  normals: false
+  # Per-point c_geo (float) and num_consistent (int) attributes.
+  confidences: true
+
+merge:
+  # Name of the merged PLY inside the output folder.
+  file_name: merged.ply
+
+cluster:
+  # Dask scheduler to connect to (tcp://host:8786); null = start a LocalCluster;
+  # "synchronous" = run every task in the driver process, one after another.
+  scheduler_address: null
+  # LocalCluster worker processes; 0 = sized to the machine (cores, and memory / 3 GB).
+  n_workers: 0
+  # Tasks a LocalCluster worker runs at once.
+  threads_per_worker: 1
+  # With adapt_max: the LocalCluster grows and shrinks between these worker counts.
+  adapt_min: null
+  # Upper worker count of adaptive scaling.
+  adapt_max: null
+  # Memory limit per LocalCluster worker ("auto", "4GB", ...).
+  memory_limit: auto
+  # Where the LocalCluster serves its dashboard (":0" = any free port); null = no dashboard.
+  dashboard_address: ":8787"
+  # Inference tasks ask for the Dask resource GPU=1 (workers started with --resources GPU=1).
+  use_gpu: false
+  # Views per infer task (raise it when one view takes well under 0.2 s).
+  infer_views_per_task: 1
+  # Views per filter task.
+  filter_views_per_task: 4
+  # Dask retries of a task that raised (per-view errors are recorded, not raised).
+  task_retries: 1
+  # When resuming, read back the chunks of views marked done and redo damaged ones.
+  verify_on_resume: true

@@ -1,0 +1,111 @@
+"""``d2hc run SCENE OUT``: the whole tiled pipeline (infer, filter, tile, fuse, merge) on Dask.
+
+Exit status: 0 when every stage finished; 3 when the run is incomplete (some views or tiles
+failed: ``d2hc status OUT`` lists them; rerunning retries them); 2 for a usage or config error
+(including a run folder made with other inputs, see ``--restart-from``); 1 for a crash.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+from pipeline.runner.driver import EXIT_INCOMPLETE, RunSummary, run_pipeline
+from pipeline.store import STAGE_NAMES
+
+log = logging.getLogger("d2hc.run")
+
+EPILOG = (f"exit status: 0 complete; {EXIT_INCOMPLETE} incomplete (failed views or tiles are "
+          "listed by `d2hc status OUT`; run again to retry them); 2 usage or config error; "
+          "1 crash. Rerunning on an existing OUT continues where it stopped.")
+
+
+def parse_adapt(text: str) -> tuple[int, int]:
+    """``MIN:MAX`` -> (min, max) worker counts."""
+    try:
+        low, high = (int(x) for x in text.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--adapt expects MIN:MAX (e.g. 1:8), got {text!r}")
+    if not 0 <= low <= high or high < 1:
+        raise argparse.ArgumentTypeError(f"--adapt needs 0 <= MIN <= MAX and MAX >= 1, got {text!r}")
+    return low, high
+
+
+def cluster_overrides(args: argparse.Namespace) -> list[str]:
+    """``--set`` strings for the cluster flags given on the command line."""
+    out = []
+    if args.workers is not None:
+        out.append(f"cluster.n_workers={args.workers}")
+    if args.threads_per_worker is not None:
+        out.append(f"cluster.threads_per_worker={args.threads_per_worker}")
+    if args.scheduler is not None:
+        out.append(f"cluster.scheduler_address={args.scheduler!r}")
+    if args.adapt is not None:
+        out += [f"cluster.adapt_min={args.adapt[0]}", f"cluster.adapt_max={args.adapt[1]}"]
+    return out
+
+
+def format_summary(summary: RunSummary) -> str:
+    """The table printed at the end of a run."""
+    lines = [f"d2hc run: {summary.scene} -> {summary.out}",
+             f"  {summary.num_views} views of {summary.width}x{summary.height} px, "
+             f"{summary.num_tiles} tiles, {summary.num_points:,} points, "
+             f"{summary.elapsed_s:.1f} s",
+             f"  {'stage':<7}{'done/total':>12}{'failed':>8}{'computed':>10}{'skipped':>9}"
+             f"{'wall s':>9}{'task s':>9}"]
+    for s in summary.stages:
+        total = "?" if s.total is None else str(s.total)
+        lines.append(f"  {s.stage:<7}{f'{s.done}/{total}':>12}{s.failed:>8}{s.computed:>10}"
+                     f"{s.skipped:>9}{s.wall_s:>9.1f}{s.task_s:>9.1f}")
+    out = summary.out
+    lines.append(f"  outputs: {summary.merged or '(no merged cloud yet)'}; tiles {out / 'tiles'}; "
+                 f"maps {out / 'store.zarr'}; config {out / 'config.yaml'}")
+    if summary.complete:
+        lines.append("  complete")
+    else:
+        lines.append(f"  INCOMPLETE: {len(summary.failures)} failed keys (see `d2hc status {out}`); "
+                     f"run again to retry them (exit status {EXIT_INCOMPLETE})")
+        for f in summary.failures[:10]:
+            lines.append(f"    {f.stage} {f.label or f.key}: {f.error}")
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    from pipeline.config import load_run_config
+
+    config = load_run_config(args.config, list(args.set or []) + cluster_overrides(args))
+    try:
+        summary = run_pipeline(args.scene, args.out, config, restart_from=args.restart_from,
+                               progress=not args.no_progress and sys.stderr.isatty())
+    except KeyboardInterrupt:
+        print("d2hc run: interrupted; run the same command again to continue", file=sys.stderr)
+        return 130
+    print(format_summary(summary))
+    return summary.exit_status
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "run", help="reconstruct a scene end to end on a Dask cluster (resumable)",
+        description=__doc__.split("\n\n")[0], epilog=EPILOG)
+    parser.add_argument("scene", help="scene folder (BlendedMVS, MVSNet/Tanks or COLMAP layout)")
+    parser.add_argument("out", help="run folder (created; an existing one is continued)")
+    parser.add_argument("--config", metavar="FILE",
+                        help="run config YAML (defaults: configs/pipeline_default.yaml)")
+    parser.add_argument("--set", action="append", metavar="KEY=VALUE",
+                        help="override a config value, e.g. model.estimator=planesweep")
+    parser.add_argument("--workers", type=int, metavar="N",
+                        help="LocalCluster worker processes (default: sized to the machine)")
+    parser.add_argument("--threads-per-worker", type=int, metavar="T",
+                        help="tasks each LocalCluster worker runs at once (default 1)")
+    parser.add_argument("--scheduler", metavar="ADDRESS",
+                        help="use this Dask scheduler (tcp://host:8786) instead of a LocalCluster; "
+                             "'synchronous' runs every task in this process")
+    parser.add_argument("--adapt", type=parse_adapt, metavar="MIN:MAX",
+                        help="let the LocalCluster scale between MIN and MAX workers")
+    parser.add_argument("--restart-from", choices=STAGE_NAMES, metavar="STAGE",
+                        help=f"redo STAGE and every later one ({', '.join(STAGE_NAMES)}); needed "
+                             "when the config or scene changed in a way that invalidates them")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    parser.set_defaults(func=run)

@@ -1,0 +1,121 @@
+"""Streaming concatenation of binary PLY point clouds with one layout (the merge stage).
+
+Only the header of each input is parsed; vertex bodies are copied in blocks, so merging needs
+a few megabytes of memory whatever the total size. Inputs are what ``pipeline.io.ply.write_ply``
+writes: ``format binary_little_endian 1.0``, one ``vertex`` element of scalar properties.
+Inputs with vertices must have the same properties in the same order; inputs with none are
+skipped (their header may list the properties in another order). The output is written to a
+temporary file next to it and renamed into place.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import uuid
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+_SIZES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2,
+          "uint16": 2, "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4,
+          "double": 8, "float64": 8}
+_MAX_HEADER_BYTES = 1 << 16
+
+
+@dataclass(frozen=True)
+class PlyHeader:
+    """What the merge needs of a PLY header.
+
+    Fields: ``count`` vertices; ``properties`` ((type, name), ...) in file order;
+    ``body_offset`` bytes before the first vertex; ``vertex_bytes`` bytes per vertex.
+    """
+
+    count: int
+    properties: tuple[tuple[str, str], ...]
+    body_offset: int
+    vertex_bytes: int
+
+
+def read_ply_header(path: str | os.PathLike) -> PlyHeader:
+    """Parse the header of a binary little-endian point-cloud PLY; ValueError naming the file."""
+    path = Path(path)
+    with open(path, "rb") as f:
+        head = f.read(_MAX_HEADER_BYTES)
+    end = head.find(b"end_header\n")
+    if not head.startswith(b"ply\n") or end < 0:
+        raise ValueError(f"{path}: not a PLY file with a header under {_MAX_HEADER_BYTES} bytes")
+    lines = head[:end].decode("ascii", errors="replace").splitlines()[1:]
+    count, properties, elements, fmt = None, [], [], None
+    for line in lines:
+        words = line.split()
+        if not words or words[0] in ("comment", "obj_info"):
+            continue
+        if words[0] == "format":
+            fmt = " ".join(words[1:])
+        elif words[0] == "element":
+            elements.append(words[1])
+            if words[1] == "vertex":
+                count = int(words[2])
+            elif int(words[2]) != 0:
+                raise ValueError(f"{path}: element {words[1]!r} is not supported (point clouds only)")
+        elif words[0] == "property":
+            if elements[-1:] != ["vertex"]:
+                continue
+            if words[1] == "list" or words[1] not in _SIZES:
+                raise ValueError(f"{path}: property {' '.join(words[1:])!r} is not a scalar")
+            properties.append((words[1], words[2]))
+    if fmt != "binary_little_endian 1.0":
+        raise ValueError(f"{path}: format {fmt!r}; only binary_little_endian 1.0 can be merged")
+    if count is None:
+        raise ValueError(f"{path}: no vertex element")
+    header = PlyHeader(count, tuple(properties), end + len(b"end_header\n"),
+                       sum(_SIZES[t] for t, _ in properties))
+    expected = header.body_offset + count * header.vertex_bytes
+    if path.stat().st_size != expected:
+        raise ValueError(f"{path}: {path.stat().st_size} bytes, but its header promises {expected} "
+                         f"({count} vertices of {header.vertex_bytes} bytes): truncated or damaged")
+    return header
+
+
+def _header_bytes(count: int, properties: Sequence[tuple[str, str]], comment: str) -> bytes:
+    lines = ["ply", "format binary_little_endian 1.0", f"comment {comment}",
+             f"element vertex {count}"]
+    lines += [f"property {t} {name}" for t, name in properties]
+    return ("\n".join(lines + ["end_header"]) + "\n").encode("ascii")
+
+
+def merge_ply_files(paths: Sequence[str | os.PathLike], out_path: str | os.PathLike,
+                    comment: str = "merged by d2hc", block_bytes: int = 1 << 24) -> int:
+    """Concatenate the vertices of ``paths`` (in order) into ``out_path``; returns the count.
+
+    With no input holding vertices, the output holds none, with the first input's properties
+    (x, y, z doubles when there is no input).
+    """
+    out_path = Path(out_path)
+    headers = [(Path(p), read_ply_header(p)) for p in paths]
+    filled = [(p, h) for p, h in headers if h.count > 0]
+    if filled:
+        properties = filled[0][1].properties
+        for p, h in filled[1:]:
+            if h.properties != properties:
+                raise ValueError(f"{p}: properties {h.properties} differ from those of "
+                                 f"{filled[0][0]} {properties}; cannot concatenate")
+    else:
+        properties = headers[0][1].properties if headers else (
+            ("double", "x"), ("double", "y"), ("double", "z"))
+    total = sum(h.count for _, h in filled)
+    tmp = out_path.with_name(f".{out_path.name}.{uuid.uuid4().hex}.tmp")
+    try:
+        with open(tmp, "wb") as out:
+            out.write(_header_bytes(total, properties, comment))
+            for p, h in filled:
+                with open(p, "rb") as f:
+                    f.seek(h.body_offset)
+                    shutil.copyfileobj(f, out, block_bytes)
+            out.flush()
+            os.fsync(out.fileno())
+        os.replace(tmp, out_path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return total

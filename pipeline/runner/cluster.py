@@ -1,0 +1,169 @@
+"""Where tasks run: a LocalCluster sized to the machine, an existing scheduler, or this process.
+
+Every worker gets the ``WorkerSetup`` plugin, also workers that join later (adaptive scaling,
+workers added to an external cluster): Dask's nanny starts worker processes with
+OMP_NUM_THREADS=1, so torch would run one thread per worker unless told otherwise, and with
+MALLOC_TRIM_THRESHOLD_=65536, which makes torch's large temporaries cost page faults.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib.util
+import logging
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+from distributed.diagnostics.plugin import WorkerPlugin
+
+from pipeline.config import ClusterSection
+
+log = logging.getLogger(__name__)
+
+SYNCHRONOUS = "synchronous"
+_MEMORY_PER_WORKER = 3 << 30   # bytes a worker needs at least, for sizing LocalClusters
+
+
+def usable_cpus() -> int:
+    """CPUs this process may run on (affinity and cgroup limits included)."""
+    from dask.system import CPU_COUNT
+
+    return int(CPU_COUNT)
+
+
+# glibc mallopt parameters (malloc.h)
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+
+
+def tune_malloc(trim_bytes: int = 256 << 20, mmap_bytes: int = 32 << 20) -> bool:
+    """Keep freed memory in this process (glibc only); True when applied.
+
+    Dask's nanny starts workers with MALLOC_TRIM_THRESHOLD_=65536, which also freezes glibc's
+    mmap threshold at 128 KiB: every large temporary tensor is then mapped and unmapped, and
+    page faults take more time than the arithmetic (measured here: the plane sweep at 256x192,
+    D=48 ran 2x slower alone and 6x slower with two workers). The stage tasks hold no data
+    between calls, so returning memory to the system at once buys nothing.
+    """
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        return bool(libc.mallopt(_M_TRIM_THRESHOLD, trim_bytes)
+                    and libc.mallopt(_M_MMAP_THRESHOLD, mmap_bytes))
+    except (OSError, AttributeError):
+        return False
+
+
+class WorkerSetup(WorkerPlugin):
+    """Prepare every worker for the stage tasks: glibc's malloc keeps freed memory
+    (``tune_malloc``), and torch's intra-op threads are ``torch_threads``, or when 0 the host's
+    CPUs divided among its task slots (the worker's threads times ``workers_per_host``)."""
+
+    name = "d2hc-worker-setup"
+
+    def __init__(self, torch_threads: int, workers_per_host: int = 1):
+        self.torch_threads = int(torch_threads)
+        self.workers_per_host = max(1, int(workers_per_host))
+
+    def setup(self, worker) -> None:
+        import torch
+
+        tune_malloc()
+        slots = max(1, worker.state.nthreads) * self.workers_per_host
+        torch.set_num_threads(self.torch_threads or max(1, usable_cpus() // slots))
+
+
+def workers_per_host(client) -> int:
+    """The most worker processes any host of ``client``'s cluster runs now (at least 1)."""
+    hosts: dict[str, int] = {}
+    for w in client.scheduler_info().get("workers", {}).values():
+        hosts[w.get("host", "")] = hosts.get(w.get("host", ""), 0) + 1
+    return max(hosts.values(), default=1)
+
+
+@dataclass(frozen=True)
+class LocalSizing:
+    """Worker processes, task slots per worker and torch threads per worker of a LocalCluster."""
+
+    n_workers: int
+    threads_per_worker: int
+    torch_threads: int
+
+
+def local_sizing(cluster: ClusterSection, torch_threads: int, cpus: int | None = None,
+                 memory_bytes: int | None = None) -> LocalSizing:
+    """Size a LocalCluster: ``n_workers`` 0 means one worker per CPU, at most one per 3 GB of
+    memory; torch threads (``model.torch_threads``, 0 = share the CPUs out) per worker."""
+    import psutil
+
+    cpus = cpus or usable_cpus()
+    memory_bytes = memory_bytes or psutil.virtual_memory().total
+    workers = cluster.n_workers or max(1, min(cpus // cluster.threads_per_worker,
+                                              memory_bytes // _MEMORY_PER_WORKER))
+    most = max(workers, cluster.adapt_max or 0)
+    threads = torch_threads or max(1, cpus // (most * cluster.threads_per_worker))
+    return LocalSizing(int(workers), cluster.threads_per_worker, int(threads))
+
+
+@contextlib.contextmanager
+def open_client(cluster: ClusterSection, torch_threads: int) -> Iterator[object | None]:
+    """A ``distributed.Client`` for the configured cluster (None for ``synchronous``).
+
+    Without ``scheduler_address`` a LocalCluster of worker processes is started (and closed on
+    exit); with ``adapt_min``/``adapt_max`` it scales adaptively. With an address the client
+    connects to that scheduler; its workers are the cluster's business.
+    """
+    from distributed import Client, LocalCluster
+
+    if cluster.scheduler_address == SYNCHRONOUS:
+        import torch
+
+        torch.set_num_threads(torch_threads or usable_cpus())
+        yield None
+        return
+    if cluster.scheduler_address:
+        if cluster.adapt_min is not None:
+            raise ValueError("--adapt scales a LocalCluster; with --scheduler, scale the external "
+                             "cluster itself (dask-jobqueue / dask-kubernetes adapt())")
+        with Client(cluster.scheduler_address) as client:
+            client.register_plugin(WorkerSetup(torch_threads, workers_per_host(client)))
+            yield client
+        return
+    sizing = local_sizing(cluster, torch_threads)
+    extra = {"resources": {"GPU": 1}} if cluster.use_gpu else {}
+    start = cluster.adapt_min if cluster.adapt_min is not None else sizing.n_workers
+    with LocalCluster(n_workers=start, threads_per_worker=sizing.threads_per_worker,
+                      processes=True, memory_limit=cluster.memory_limit,
+                      dashboard_address=cluster.dashboard_address, **extra) as local:
+        if cluster.adapt_min is not None:
+            local.adapt(minimum=cluster.adapt_min, maximum=cluster.adapt_max)
+        with Client(local) as client:
+            client.register_plugin(WorkerSetup(sizing.torch_threads))
+            yield client
+
+
+def describe_client(client) -> str:
+    """One line: scheduler, workers and dashboard (or why there is none)."""
+    if client is None:
+        return "scheduler: synchronous (every task in this process)"
+    info = client.scheduler_info()
+    workers = info.get("workers", {})
+    threads = sum(w.get("nthreads", 0) for w in workers.values())
+    line = f"scheduler: {client.scheduler.address}, {len(workers)} workers, {threads} threads"
+    link = client.dashboard_link if importlib.util.find_spec("bokeh") else None  # it serves it
+    if link and _has_dashboard(info):
+        return f"{line}; dashboard: {link}"
+    return f"{line}; no dashboard (install bokeh, or set cluster.dashboard_address)"
+
+
+def _has_dashboard(info: dict) -> bool:
+    return "dashboard" in info.get("services", {})
+
+
+def gpu_workers(client) -> int:
+    """Workers that advertise the resource GPU."""
+    if client is None:
+        return 0
+    return sum(1 for w in client.scheduler_info().get("workers", {}).values()
+               if w.get("resources", {}).get("GPU", 0) > 0)

@@ -1,0 +1,418 @@
+"""The driver of ``d2hc run``: prepare the run folder, plan each phase, execute it, summarise.
+
+Phases, each planned from what the store says is done, then executed (``execute``):
+
+1. verify (when resuming): read back the chunks of views marked done; damaged ones are redone.
+2. infer + filter, in one graph (a filter task waits for its views' and neighbours' infer).
+3. tile: one task cuts the ground plane and assigns views to tiles (``OUT/tiles.json``).
+4. fuse: one task per tile with views; each writes ``OUT/tiles/<id>.ply``.
+5. merge: one task streams the tiles into ``OUT/merged.ply``.
+
+Results downstream of work redone in this run are cleared first: a filter redone means the
+tile plan (and so fuse and merge) is redone; a fuse redone means merge is redone. A view whose
+filter ran without some neighbours' depth (their infer had failed) is filtered again once
+those neighbours are retried. The driver writes ``OUT/run.json`` (state, times; read by
+``d2hc status``) and refuses to start while another live driver holds the folder.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import os
+import socket
+import time
+import uuid
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from configs.loader import to_dict
+from pipeline.config import STAGE_SECTIONS, RunConfig, config_yaml, stage_config
+from pipeline.fingerprint import config_fingerprint, file_fingerprint, scene_fingerprint
+from pipeline.runner import cluster as clusters
+from pipeline.runner import plan as planning
+from pipeline.runner.execute import DependencyFailed, Outcome, Progress, run_in_process, run_on_dask
+from pipeline.runner.plan import RunContext, TaskReport
+from pipeline.runner.tileplan import read_tile_plan, tile_path
+from pipeline.scene import Scene
+from pipeline.store import STAGE_NAMES, FailureRecord, RunStore
+from tiling import ground_frame_from_cameras
+
+log = logging.getLogger("d2hc.run")
+
+RUN_STATE_FILE = "run.json"
+CONFIG_FILE = "config.yaml"
+WORK_DIR = "work"
+# Exit statuses of ``d2hc run`` (also in the command's help).
+EXIT_COMPLETE, EXIT_CRASHED, EXIT_USAGE, EXIT_INCOMPLETE = 0, 1, 2, 3
+
+
+@dataclass(frozen=True)
+class StageStats:
+    """One stage at the end of a run: keys done / total (None: unknown), failed keys, and what
+    this run did (computed, skipped keys; wall seconds of its phase; seconds inside tasks)."""
+
+    stage: str
+    done: int
+    total: int | None
+    failed: int
+    computed: int = 0
+    skipped: int = 0
+    wall_s: float = 0.0
+    task_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class RunSummary:
+    """What ``run_pipeline`` returns and ``d2hc run`` prints."""
+
+    out: Path
+    scene: Path
+    num_views: int
+    height: int
+    width: int
+    stages: tuple[StageStats, ...]
+    num_tiles: int
+    num_points: int
+    merged: Path | None
+    complete: bool
+    elapsed_s: float
+    scheduler: str
+    failures: tuple[FailureRecord, ...] = ()
+    reports: tuple[TaskReport, ...] = field(default=(), repr=False)
+
+    @property
+    def exit_status(self) -> int:
+        return EXIT_COMPLETE if self.complete else EXIT_INCOMPLETE
+
+
+# --- preparing the run folder -------------------------------------------------------------------
+def _write_text_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def read_run_state(out: str | os.PathLike) -> dict | None:
+    """``OUT/run.json`` (state, pid, host, times), or None before the first run."""
+    path = Path(out) / RUN_STATE_FILE
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        return None
+    except ValueError as exc:
+        raise ValueError(f"{path}: unreadable run state ({exc})") from exc
+
+
+def driver_alive(state: dict | None) -> bool:
+    """True when ``state`` says running and its driver process still exists on this host."""
+    if not state or state.get("state") != "running" or state.get("host") != socket.gethostname():
+        return False
+    try:
+        os.kill(int(state["pid"]), 0)
+    except (ProcessLookupError, ValueError, KeyError):
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _write_run_state(out: Path, state: dict) -> None:
+    _write_text_atomic(out / RUN_STATE_FILE, json.dumps(state, indent=1))
+
+
+def scene_size(scene: Scene) -> tuple[int, int]:
+    """(height, width) shared by all views; ValueError naming two views that differ."""
+    sizes = {(v.height, v.width): v.name for v in scene.views}
+    if len(sizes) != 1:
+        (a, na), (b, nb) = list(sizes.items())[:2]
+        raise ValueError(f"scene {scene.root}: views differ in size (view {na} is {a[1]}x{a[0]}, "
+                         f"view {nb} is {b[1]}x{b[0]}); set scene.max_size_px so that all match")
+    return next(iter(sizes))
+
+
+def checkpoint_fingerprint(config: RunConfig) -> str:
+    """sha256 of the checkpoint file (network), or a constant naming the plane sweep."""
+    if config.model.estimator != "network":
+        return f"none:{config.model.estimator}"
+    from pipeline.inference import checkpoint_path
+
+    return file_fingerprint(checkpoint_path(config.model))
+
+
+def fingerprints(scene: Scene, config: RunConfig, checkpoint: str) -> dict[str, str]:
+    """The run store's fingerprints (``pipeline.store.FINGERPRINT_NAMES``) of this run."""
+    out = {"scene": scene_fingerprint(scene), "checkpoint": checkpoint}
+    out.update({name: config_fingerprint(stage_config(config, name)) for name in STAGE_SECTIONS})
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class PreparedRun:
+    """A run folder ready for planning: its store, scene and task context."""
+
+    store: RunStore
+    scene: Scene
+    ctx: RunContext
+    resumed: bool
+
+
+def prepare_run(scene_path: str | os.PathLike, out: str | os.PathLike, config: RunConfig,
+                restart_from: str | None = None) -> PreparedRun:
+    """Read the scene, open (or create) the store, write ``OUT/config.yaml``.
+
+    Raises ``IncompatibleStoreError`` when the store was made with inputs this config changes
+    and ``restart_from`` does not cover them, and ValueError when another driver is running.
+    """
+    from pipeline.readers import read_scene
+
+    out, scene_path = Path(out).resolve(), Path(scene_path).resolve()
+    state = read_run_state(out) if out.exists() else None
+    if driver_alive(state):
+        raise ValueError(f"{out} is in use by another d2hc run (pid {state['pid']}, started "
+                         f"{state.get('started_utc')}); wait for it or stop it first")
+    if restart_from is not None and restart_from not in STAGE_NAMES:
+        raise ValueError(f"--restart-from {restart_from!r}: stages are {', '.join(STAGE_NAMES)}")
+    work_dir = out / WORK_DIR
+    scene = read_scene(scene_path, work_dir=work_dir, max_size=config.scene.max_size_px,
+                       multiple=config.scene.size_multiple)
+    if len(scene) == 0:
+        raise ValueError(f"scene {scene_path} has no views")
+    height, width = scene_size(scene)
+    checkpoint = checkpoint_fingerprint(config)
+    prints = fingerprints(scene, config, checkpoint)
+    resumed = (out / "store.zarr" / "zarr.json").exists()
+    store = RunStore.create_or_open(out, len(scene), height, width, prints, to_dict(config),
+                                    restart_from=restart_from)
+    _write_text_atomic(out / CONFIG_FILE, "# resolved config of the last d2hc run in this folder\n"
+                       + config_yaml(config))
+    frame = ground_frame_from_cameras(np.stack([v.cam_from_world for v in scene.views]),
+                                      method=config.ground.up_method)
+    ctx = RunContext(out=str(out), scene_path=str(scene_path), work_dir=str(work_dir),
+                     scene_fingerprint=prints["scene"], checkpoint_fingerprint=checkpoint,
+                     ground_frame=frame.to_dict(), config=config)
+    return PreparedRun(store, scene, ctx, resumed)
+
+
+# --- executing phases ---------------------------------------------------------------------------
+class _Phases:
+    """Executes task lists on the client (or in process), records failures and statistics."""
+
+    def __init__(self, run: PreparedRun, client, progress: bool):
+        self.run, self.client, self.progress = run, client, progress
+        self.reports: list[TaskReport] = []
+        self.stats: dict[str, dict] = {}
+
+    def execute(self, tasks: Sequence, totals: dict[str, tuple[int, int]]) -> list[Outcome]:
+        if not tasks:
+            return []
+        started = time.time()
+        bars = Progress(totals, self.progress)
+        try:
+            if self.client is None:
+                outcomes = run_in_process(tasks, bars)
+            else:
+                outcomes = run_on_dask(self.client, tasks, bars,
+                                       retries=self.run.ctx.config.cluster.task_retries)
+        finally:
+            bars.close()
+        for outcome in outcomes:
+            self._record(outcome)
+        for stage in {t.stage for t in tasks}:   # from the phase's start to the stage's last task
+            last = max(o.finished for o in outcomes if o.task.stage == stage)
+            self.stats[stage]["wall_s"] += last - started
+        return outcomes
+
+    def _record(self, outcome: Outcome) -> None:
+        stage = outcome.task.stage
+        entry = self.stats.setdefault(stage, {"computed": 0, "skipped": 0, "wall_s": 0.0,
+                                              "task_s": 0.0})
+        if outcome.report is not None:
+            self.reports.append(outcome.report)
+            entry["computed"] += len(outcome.report.computed)
+            entry["skipped"] += len(outcome.report.skipped)
+            entry["task_s"] += outcome.report.seconds
+            return
+        error = outcome.error
+        message = str(error) if isinstance(error, DependencyFailed) else error
+        log.warning("task %s failed: %s: %s", outcome.task.key, type(error).__name__, error)
+        if stage.startswith("verify_"):
+            return
+        store = self.run.store
+        for item in outcome.task.items:
+            if not store.is_done(stage, item):
+                store.mark_failed(stage, item, message)
+
+
+def _view_totals(store: RunStore, stages: Sequence[str]) -> dict[str, tuple[int, int]]:
+    num_views = store.shape[0]
+    return {s: (len(store.done_keys(s)), num_views) for s in stages}
+
+
+def _verify(phases: _Phases) -> None:
+    """Phase 1: chunks of done views read back; tile files and the merged cloud checked."""
+    from pipeline.io.ply_merge import read_ply_header
+
+    run = phases.run
+    store, token = run.store, planning.run_token()
+    tasks = []
+    for stage in ("infer", "filter"):
+        tasks += planning.plan_verify(run.ctx, stage, store.done_keys(stage), token)
+    outcomes = phases.execute(tasks, {})
+    damaged = sorted({v for o in outcomes if o.report for v in o.report.failed})
+    if damaged:
+        log.warning("%d views had missing or corrupt chunks and are redone: %s", len(damaged),
+                    damaged[:20])
+    for tile_id in store.done_keys("fuse"):
+        record = store.done_record("fuse", tile_id) or {}
+        try:
+            ok = read_ply_header(tile_path(run.ctx.out, tile_id)).count == record.get("num_points")
+        except (OSError, ValueError):
+            ok = False
+        if not ok:
+            log.warning("tile %s: its PLY is missing or damaged; it is fused again", tile_id)
+            store.forget("fuse", tile_id)
+    if store.is_done("merge", "run"):
+        merged = Path(run.ctx.out) / run.ctx.config.merge.file_name
+        record = store.done_record("merge", "run") or {}
+        try:
+            ok = read_ply_header(merged).count == record.get("num_points")
+        except (OSError, ValueError):
+            ok = False
+        if not ok:
+            log.warning("%s is missing or damaged; it is merged again", merged)
+            store.forget("merge", "run")
+
+
+def _view_phase(phases: _Phases) -> None:
+    """Phase 2: infer and filter whatever is not done."""
+    run = phases.run
+    store, num_views = run.store, len(run.scene)
+    infer_done = set(store.done_keys("infer"))
+    filter_done = set(store.done_keys("filter"))
+    incomplete = {v for v in filter_done
+                  if (store.done_record("filter", v) or {}).get("missing_neighbors")}
+    for v in sorted(incomplete):  # filtered without some neighbours: their infer is retried now
+        store.forget("filter", v)
+    pending_infer = sorted(set(range(num_views)) - infer_done)
+    pending_filter = sorted(set(range(num_views)) - (filter_done - incomplete))
+    if pending_filter and store.done_keys("tile"):
+        log.info("%d views are filtered anew: the tile plan, tiles and merged cloud will be redone",
+                 len(pending_filter))
+        store.restart_from("tile")
+    tasks = planning.plan_view_stages(run.ctx, run.scene, pending_infer, pending_filter,
+                                      planning.run_token())
+    phases.execute(tasks, _view_totals(store, ("infer", "filter")))
+
+
+def _tile_phases(phases: _Phases) -> None:
+    """Phases 3 to 5: tile, fuse, merge."""
+    run = phases.run
+    store, ctx = run.store, run.ctx
+    plan = read_tile_plan(ctx.out)
+    if store.is_done("tile", "run") and (plan is None
+                                         or list(plan.views) != store.done_keys("filter")):
+        log.info("the tile plan does not match the filtered views: tiling again")
+        store.restart_from("tile")
+    if not store.is_done("tile", "run"):
+        store.restart_from("tile")  # tiles and merged cloud of an older plan are stale
+        phases.execute(planning.plan_tile(ctx, planning.run_token()), {"tile": (0, 1)})
+        plan = read_tile_plan(ctx.out)
+    if not store.is_done("tile", "run") or plan is None:
+        return
+    done = set(store.done_keys("fuse"))
+    pending = [t for t in plan.tiles if t.id not in done]
+    if pending:
+        if store.is_done("merge", "run"):
+            store.restart_from("merge")
+        phases.execute(planning.plan_fuse(ctx, plan, pending, planning.run_token()),
+                       {"fuse": (len(plan.tiles) - len(pending), len(plan.tiles))})
+    if all(store.is_done("fuse", t.id) for t in plan.tiles) and not store.is_done("merge", "run"):
+        phases.execute(planning.plan_merge(ctx, plan, planning.run_token()), {"merge": (0, 1)})
+
+
+@contextlib.contextmanager
+def _client_for(config: RunConfig, client):
+    if client is not None:
+        client.register_plugin(clusters.WorkerSetup(config.model.torch_threads,
+                                                     clusters.workers_per_host(client)))
+        yield client
+        return
+    with clusters.open_client(config.cluster, config.model.torch_threads) as own:
+        yield own
+
+
+def summarize(run: PreparedRun, phases: _Phases | None, elapsed_s: float,
+              scheduler: str) -> RunSummary:
+    """Per-stage counts from the store plus what this run's tasks reported."""
+    store, ctx = run.store, run.ctx
+    plan = read_tile_plan(ctx.out) if store.is_done("tile", "run") else None
+    num_views, height, width = store.shape
+    totals = {"infer": num_views, "filter": num_views, "tile": 1,
+              "fuse": None if plan is None else len(plan.tiles), "merge": 1}
+    stats = phases.stats if phases else {}
+    stages = []
+    for stage, done, failed, _ in store.summary():
+        s = stats.get(stage, {})
+        stages.append(StageStats(stage, done, totals[stage], failed, s.get("computed", 0),
+                                 s.get("skipped", 0), s.get("wall_s", 0.0), s.get("task_s", 0.0)))
+    complete = all(s.total is not None and s.done == s.total for s in stages)
+    merge_record = store.done_record("merge", "run") if store.is_done("merge", "run") else None
+    merged = Path(ctx.out) / ctx.config.merge.file_name if merge_record else None
+    return RunSummary(out=Path(ctx.out), scene=Path(ctx.scene_path), num_views=num_views,
+                      height=height, width=width, stages=tuple(stages),
+                      num_tiles=0 if plan is None else len(plan.tiles),
+                      num_points=int(merge_record["num_points"]) if merge_record else 0,
+                      merged=merged, complete=complete, elapsed_s=elapsed_s, scheduler=scheduler,
+                      failures=tuple(store.failures()),
+                      reports=tuple(phases.reports) if phases else ())
+
+
+def run_pipeline(scene_path: str | os.PathLike, out: str | os.PathLike, config: RunConfig,
+                 restart_from: str | None = None, client=None, progress: bool = False) -> RunSummary:
+    """Run (or continue) the whole pipeline on ``scene_path`` into the folder ``out``.
+
+    ``client``: an existing ``distributed.Client`` to use; None = what ``config.cluster`` says
+    (a LocalCluster, a scheduler address, or ``synchronous``). Per-key failures are recorded
+    and the run goes on; ``RunSummary.complete`` says whether every stage finished.
+    """
+    clock, started = time.perf_counter(), time.time()
+    run = prepare_run(scene_path, out, config, restart_from)
+    out = Path(run.ctx.out)
+    state = {"state": "running", "pid": os.getpid(), "host": socket.gethostname(),
+             "scene": run.ctx.scene_path, "started_unix": started,
+             "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(started))}
+    _write_run_state(out, state)
+    phases, scheduler = None, ""
+    try:
+        with _client_for(config, client) as active:
+            scheduler = clusters.describe_client(active)
+            log.info("%s", scheduler)
+            state["scheduler"] = scheduler
+            _write_run_state(out, state)
+            if config.cluster.use_gpu and active is not None and not clusters.gpu_workers(active):
+                log.warning("cluster.use_gpu: no worker has the resource GPU yet; infer tasks "
+                            "wait for one (start workers with --resources GPU=1)")
+            phases = _Phases(run, active, progress)
+            if run.resumed and config.cluster.verify_on_resume:
+                _verify(phases)
+            _view_phase(phases)
+            _tile_phases(phases)
+        summary = summarize(run, phases, time.perf_counter() - clock, scheduler)
+        state.update({"state": "complete" if summary.complete else "incomplete",
+                      "finished_unix": time.time(),
+                      "stage_wall_s": {s.stage: round(s.wall_s, 3) for s in summary.stages}})
+        return summary
+    except BaseException as exc:
+        state.update({"state": "failed", "finished_unix": time.time(),
+                      "error": f"{type(exc).__name__}: {exc}"})
+        raise
+    finally:
+        _write_run_state(out, state)

@@ -1,0 +1,124 @@
+"""Executing a task list: in this process one task after another, or on a Dask cluster.
+
+Both executors take tasks in dependency order (``pipeline.runner.plan``) and return one
+``Outcome`` per task: its ``TaskReport`` or the error that stopped it. A task whose dependency
+failed is not run (in-process) or fails with that dependency's error (Dask); either way its
+outcome carries an error, and the driver records it against the task's keys. Progress is shown
+per stage as tqdm bars advanced as tasks complete (``as_completed``).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from pipeline.runner.plan import Task, TaskReport
+
+log = logging.getLogger(__name__)
+
+
+class DependencyFailed(RuntimeError):
+    """A task was not run because a task it waits for failed."""
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """What became of one task; ``finished`` is the driver's clock (epoch seconds)."""
+
+    task: Task
+    report: TaskReport | None
+    error: BaseException | None
+    finished: float
+
+
+class Progress:
+    """One tqdm bar per stage: ``totals`` stage -> (keys already done, keys in all)."""
+
+    def __init__(self, totals: dict[str, tuple[int, int]], enabled: bool):
+        self.bars = {}
+        if enabled:
+            from tqdm import tqdm
+
+            for position, (stage, (done, total)) in enumerate(totals.items()):
+                self.bars[stage] = tqdm(total=total, initial=done, desc=f"{stage:<6}",
+                                        unit="key", position=position, leave=True,
+                                        dynamic_ncols=True)
+
+    def advance(self, stage: str, count: int) -> None:
+        if stage in self.bars:
+            self.bars[stage].update(count)
+
+    def close(self) -> None:
+        for bar in self.bars.values():
+            bar.close()
+
+
+def _stage_totals(tasks: Sequence[Task]) -> dict[str, tuple[int, int]]:
+    totals: dict[str, tuple[int, int]] = {}
+    for task in tasks:
+        done, total = totals.get(task.stage, (0, 0))
+        totals[task.stage] = (done, total + len(task.items))
+    return totals
+
+
+def run_in_process(tasks: Sequence[Task], progress: Progress | None = None) -> list[Outcome]:
+    """Run ``tasks`` here, in order; a task whose dependency failed is skipped with an error."""
+    progress = progress or Progress(_stage_totals(tasks), enabled=False)
+    outcomes: dict[str, Outcome] = {}
+    for task in tasks:
+        deps = [outcomes[d] for d in task.deps if d in outcomes]
+        failed = [d for d in deps if d.error is not None]
+        if failed:
+            error = DependencyFailed(f"not run: {failed[0].task.key} failed ({failed[0].error})")
+            outcomes[task.key] = Outcome(task, None, error, time.time())
+        else:
+            try:
+                report = task.func(*task.args, *[d.report for d in deps])
+                outcomes[task.key] = Outcome(task, report, None, time.time())
+            except Exception as exc:
+                log.debug("task %s failed", task.key, exc_info=True)
+                outcomes[task.key] = Outcome(task, None, exc, time.time())
+        progress.advance(task.stage, len(task.items))
+    return list(outcomes.values())
+
+
+def run_on_dask(client, tasks: Sequence[Task], progress: Progress | None = None,
+                retries: int = 1) -> list[Outcome]:
+    """Submit ``tasks`` to ``client`` (keys = task keys) and collect them as they complete.
+
+    Dependencies are passed as futures, so the scheduler orders the work and moves only the
+    small reports. Tasks are not pure (``pure=False``): they write files. On interrupt the
+    futures are cancelled.
+    """
+    from distributed import as_completed
+
+    progress = progress or Progress(_stage_totals(tasks), enabled=False)
+    futures, task_of = {}, {}
+    for task in tasks:
+        deps = [futures[d] for d in task.deps if d in futures]
+        future = client.submit(task.func, *task.args, *deps, key=task.key, pure=False,
+                               resources=task.resources, retries=retries, priority=task.priority)
+        futures[task.key] = future
+        task_of[future.key] = task
+    outcomes = []
+    try:
+        for future in as_completed(list(futures.values())):
+            task = task_of[future.key]
+            if future.status == "finished":
+                outcomes.append(Outcome(task, future.result(), None, time.time()))
+            else:
+                try:
+                    error = future.exception()
+                except Exception as exc:  # cancelled futures have no exception to fetch
+                    error = exc
+                outcomes.append(Outcome(task, None, error or RuntimeError(future.status),
+                                        time.time()))
+            progress.advance(task.stage, len(task.items))
+    except BaseException:
+        client.cancel(list(futures.values()))
+        raise
+    finally:
+        futures.clear()
+    return outcomes

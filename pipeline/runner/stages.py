@@ -1,0 +1,373 @@
+"""Stage functions: what one task does on a worker (or in the driver, synchronously).
+
+Each is a function of (context, keys) that reads its inputs from the scene's files and the run
+store, writes whole, distinct outputs (a view's chunks, a tile's PLY) and then its done marker,
+and returns a ``TaskReport``. Keys already marked done are skipped, so a task that runs twice
+(its worker died after writing, Dask retried it elsewhere) does no harm, and two runs of the
+same key write the same bytes. A per-key error (an unreadable image, say) is recorded in the
+store with ``mark_failed`` and the task goes on with its other keys; only errors that concern
+the whole task (the store cannot be opened) propagate to Dask.
+
+Per worker process, the scene is read once and the depth estimator built once (module-level
+caches keyed by the scene and by the model config plus the checkpoint's fingerprint).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import os
+import resource
+import socket
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from fusion.backproject import view_points
+from fusion.consistency import FilterResult, filter_depth
+from fusion.voxel import VoxelGroups, voxel_centres, voxel_index
+from pipeline.fingerprint import config_fingerprint, scene_fingerprint
+from pipeline.runner.plan import RunContext, TaskReport
+from pipeline.runner.tileplan import TILE_DIR, TileEntry, TilePlan, tile_path, write_tile_plan
+from pipeline.scene import Scene
+from pipeline.store import RunStore
+from tiling import (GroundFrame, TileGrid, assign_views_to_tiles, ground_bounds, plan_tile_grid)
+
+log = logging.getLogger(__name__)
+
+_SCENES: dict = {}
+_ESTIMATORS: dict = {}
+_MODEL_LOADS = 0
+_CACHE_LOCK = threading.Lock()   # a worker may run several tasks at once (threads_per_worker)
+
+
+def _worker_name() -> str:
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
+def _peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
+
+
+def _report(stage: str, key: str, started: float, clock: float, **fields) -> TaskReport:
+    return TaskReport(stage=stage, key=key, seconds=time.perf_counter() - clock, started=started,
+                      worker=_worker_name(), peak_rss_mb=_peak_rss_mb(),
+                      model_loads=_MODEL_LOADS, **fields)
+
+
+def worker_scene(ctx: RunContext) -> Scene:
+    """The run's scene, read once per process; RuntimeError when it changed on disk."""
+    from pipeline.readers import read_scene
+
+    section = ctx.config.scene
+    key = (ctx.scene_path, ctx.work_dir, section, ctx.scene_fingerprint)
+    with _CACHE_LOCK:
+        if key not in _SCENES:
+            scene = read_scene(ctx.scene_path, work_dir=ctx.work_dir,
+                               max_size=section.max_size_px, multiple=section.size_multiple)
+            if scene_fingerprint(scene) != ctx.scene_fingerprint:
+                raise RuntimeError(f"scene {ctx.scene_path} changed on disk since the run started "
+                                   "(its cameras, sizes or pairs differ); start the run again")
+            _SCENES.clear()
+            _SCENES[key] = scene
+        return _SCENES[key]
+
+
+def worker_estimator(ctx: RunContext):
+    """The ``DepthInferencer`` of the run's model config and checkpoint, built once per process.
+
+    Its torch threads are the process's current setting (the worker plugin of
+    ``pipeline.runner.cluster`` sets them), so building it changes nothing else.
+    """
+    global _MODEL_LOADS
+    from pipeline.inference import DepthInferencer
+
+    model = ctx.config.model
+    key = (config_fingerprint(dataclasses.replace(model, torch_threads=0)),
+           ctx.checkpoint_fingerprint)
+    with _CACHE_LOCK:
+        if key not in _ESTIMATORS:
+            _ESTIMATORS.clear()
+            _ESTIMATORS[key] = DepthInferencer(dataclasses.replace(
+                model, torch_threads=model.torch_threads or torch.get_num_threads()))
+            _MODEL_LOADS += 1
+        return _ESTIMATORS[key]
+
+
+# --- infer ------------------------------------------------------------------------------------
+def infer_task(ctx: RunContext, views: tuple[int, ...], *after) -> TaskReport:
+    """Depth and probability of ``views`` into the store (arrays ``depth``, ``prob``)."""
+    started, clock = time.time(), time.perf_counter()
+    store, scene = RunStore(ctx.out), worker_scene(ctx)
+    computed, skipped, failed = [], [], []
+    todo = [v for v in views if not store.is_done("infer", v)]
+    skipped = [v for v in views if v not in todo]
+    estimator = worker_estimator(ctx) if todo else None
+    for v in todo:
+        view_clock = time.perf_counter()
+        try:
+            depth, prob = estimator.infer(scene, v)
+            store.write_view("infer", v, depth=depth, prob=prob,
+                             info={"label": scene.views[v].name,
+                                   "seconds": round(time.perf_counter() - view_clock, 4)})
+            computed.append(v)
+        except Exception as exc:  # recorded per view, the others go on
+            log.warning("infer of view %s failed: %s", scene.views[v].name, exc)
+            store.mark_failed("infer", v, exc, label=scene.views[v].name)
+            failed.append(v)
+    return _report("infer", f"infer-{views[0]}", started, clock, computed=tuple(computed),
+                   skipped=tuple(skipped), failed=tuple(failed))
+
+
+# --- filter -----------------------------------------------------------------------------------
+def _empty_filter(height: int, width: int) -> FilterResult:
+    zeros = torch.zeros((height, width))
+    return FilterResult(mask=torch.zeros((height, width), dtype=torch.bool), fused_depth=zeros,
+                        c_geo=zeros, num_consistent=torch.zeros((height, width), dtype=torch.int32))
+
+
+def filter_view(ctx: RunContext, store: RunStore, scene: Scene, v: int) -> tuple[dict, list[int]]:
+    """Filter view ``v`` against its neighbours whose depth the store holds.
+
+    Returns (the filter stage's arrays for ``v``, the neighbours left out for lack of depth).
+    """
+    cfg, view = ctx.config.filter, scene.views[v]
+    if not store.is_done("infer", v):
+        raise RuntimeError(f"view {view.name} has no depth map (its infer failed; see the infer "
+                           "failures)")
+    neighbours = scene.neighbor_indices(v, cfg.num_neighbors)
+    usable = [j for j in neighbours if store.is_done("infer", j)]
+    missing = [j for j in neighbours if j not in usable]
+    depth = torch.from_numpy(store.read("depth", v))
+    prob = torch.from_numpy(store.read("prob", v))
+    if usable:
+        sources = []
+        for j in usable:
+            src = store.read("depth", j)
+            if cfg.mask_sources_by_prob:
+                src = np.where(store.read("prob", j) >= cfg.prob_thresh, src, 0.0).astype(np.float32)
+            sources.append(torch.from_numpy(src))
+        result = filter_depth(depth, prob, view.K, view.cam_from_world, torch.stack(sources),
+                              np.stack([scene.views[j].K for j in usable]),
+                              np.stack([scene.views[j].cam_from_world for j in usable]), cfg)
+    else:
+        result = _empty_filter(*depth.shape)
+    points = view_points(result, view.K, view.cam_from_world).points.numpy()
+    frame = GroundFrame.from_dict(ctx.ground_frame)
+    arrays = {"filtered_depth": result.fused_depth.numpy(), "mask": result.mask.numpy(),
+              "c_geo": result.c_geo.numpy(),
+              "num_consistent": result.num_consistent.clamp(0, 255).to(torch.uint8).numpy(),
+              "ground_bounds": ground_bounds(frame, points), "num_points": np.int64(len(points))}
+    return arrays, missing
+
+
+def filter_task(ctx: RunContext, views: tuple[int, ...], *after) -> TaskReport:
+    """Consistency-filter ``views`` (arrays filtered_depth, mask, c_geo, num_consistent, ground
+    bounds and point count); the done marker lists the neighbours that had no depth."""
+    started, clock = time.time(), time.perf_counter()
+    store, scene = RunStore(ctx.out), worker_scene(ctx)
+    computed, skipped, failed, points = [], [], [], 0
+    for v in views:
+        if store.is_done("filter", v):
+            skipped.append(v)
+            continue
+        try:
+            arrays, missing = filter_view(ctx, store, scene, v)
+            store.write_view("filter", v, info={"label": scene.views[v].name,
+                                                "missing_neighbors": missing}, **arrays)
+            computed.append(v)
+            points += int(arrays["num_points"])
+        except Exception as exc:
+            log.warning("filter of view %s failed: %s", scene.views[v].name, exc)
+            store.mark_failed("filter", v, exc, label=scene.views[v].name)
+            failed.append(v)
+    return _report("filter", f"filter-{views[0]}", started, clock, computed=tuple(computed),
+                   skipped=tuple(skipped), failed=tuple(failed), num_points=points)
+
+
+# --- verify -----------------------------------------------------------------------------------
+def verify_task(ctx: RunContext, stage: str, views: tuple[int, ...], *after) -> TaskReport:
+    """Read back the chunks of ``views`` marked done in ``stage``; damaged views lose their
+    marker (reported as failed) and are redone by the plan that follows."""
+    started, clock = time.time(), time.perf_counter()
+    store = RunStore(ctx.out)
+    damaged = tuple(v for v in views if not store.is_done(stage, v, verify=True))
+    ok = tuple(v for v in views if v not in damaged)
+    return _report(f"verify_{stage}", f"verify-{stage}-{views[0]}", started, clock,
+                   computed=ok, failed=damaged)
+
+
+# --- tile -------------------------------------------------------------------------------------
+def make_tile_plan(ctx: RunContext, store: RunStore) -> TilePlan:
+    """Grid and view-to-tile assignment from the bounds of the views the filter stage holds."""
+    views = store.done_keys("filter")
+    bounds = np.stack([store.read("ground_bounds", v) for v in views]) if views \
+        else np.zeros((0, 4))
+    counts = np.array([int(store.read("num_points", v)) for v in views], dtype=np.int64)
+    with_points = (counts > 0) & np.isfinite(bounds).all(axis=1)
+    if not with_points.any():
+        return TilePlan(None, (), tuple(views), 0)
+    frame = GroundFrame.from_dict(ctx.ground_frame)
+    grid = plan_tile_grid(frame, ctx.config.tile.tiling(), bounds, counts)
+    bounds = np.where(with_points[:, None], bounds, np.nan)
+    assignment = assign_views_to_tiles(grid, bounds)
+    tiles = []
+    for t in range(grid.num_tiles):
+        members = assignment.views_of_tile(t)
+        if len(members):
+            tiles.append(TileEntry(t, grid.tile_id(t), tuple(int(views[i]) for i in members),
+                                   int(counts[members].sum())))
+    return TilePlan(grid, tuple(tiles), tuple(views), int(counts.sum()))
+
+
+def tile_task(ctx: RunContext, *after) -> TaskReport:
+    """Write ``OUT/tiles.json`` and drop tile files of an earlier plan."""
+    started, clock = time.time(), time.perf_counter()
+    store = RunStore(ctx.out)
+    if store.is_done("tile", "run"):
+        return _report("tile", "tile", started, clock, skipped=("run",))
+    plan = make_tile_plan(ctx, store)
+    write_tile_plan(ctx.out, plan)
+    keep = {f"{t.id}.ply" for t in plan.tiles}
+    folder = Path(ctx.out) / TILE_DIR
+    folder.mkdir(exist_ok=True)
+    for stale in folder.iterdir():
+        if stale.name not in keep:
+            stale.unlink()
+    store.mark_done("tile", "run", {"num_tiles": len(plan.tiles), "num_views": len(plan.views),
+                                    "num_points": plan.num_points})
+    return _report("tile", "tile", started, clock, computed=("run",), num_points=plan.num_points)
+
+
+# --- fuse -------------------------------------------------------------------------------------
+def _tile_points(ctx: RunContext, store: RunStore, scene: Scene, grid: TileGrid, tile: int,
+                 views: tuple[int, ...]) -> dict:
+    """Points of ``views`` that belong to ``tile``'s core, as numpy columns (view order, then
+    pixel order). With voxels, a point belongs to the tile holding its voxel's centre."""
+    from pipeline.image_io import read_image
+
+    fuse = ctx.config.fuse
+    columns: dict[str, list] = {"points": [], "colors": [], "normals": [], "c_geo": [],
+                                "num_consistent": [], "voxels": []}
+    for v in views:
+        view = scene.views[v]
+        a = store.read_view("filter", v)
+        result = FilterResult(mask=torch.from_numpy(a["mask"]),
+                              fused_depth=torch.from_numpy(a["filtered_depth"]),
+                              c_geo=torch.from_numpy(a["c_geo"]),
+                              num_consistent=torch.from_numpy(a["num_consistent"].astype(np.int32)))
+        colors = torch.from_numpy(read_image(view)) if fuse.colors else None
+        vp = view_points(result, view.K, view.cam_from_world, colors, with_normals=fuse.normals,
+                         view_index=v)
+        points = vp.points.numpy()
+        if fuse.voxel_size_m is not None:
+            voxels = voxel_index(grid.frame.to_ground(points), fuse.voxel_size_m)
+            owner = grid.tile_of_uv(voxel_centres(voxels, fuse.voxel_size_m)[:, :2])
+            columns["voxels"].append(voxels[owner == tile])
+        else:
+            owner = grid.tile_of_points(points)
+        keep = owner == tile
+        columns["points"].append(points[keep])
+        columns["c_geo"].append(vp.c_geo.numpy()[keep])
+        columns["num_consistent"].append(vp.num_consistent.numpy().astype(np.int32)[keep])
+        if fuse.colors:
+            columns["colors"].append(vp.colors.numpy()[keep])
+        if fuse.normals:
+            columns["normals"].append(vp.normals.numpy()[keep])
+    return {k: np.concatenate(v) if v else None for k, v in columns.items()}
+
+
+def _cloud(ctx: RunContext, columns: dict):
+    """The tile's ``PlyCloud``: its points, or their voxel means."""
+    from pipeline.io.ply import PlyCloud
+
+    fuse = ctx.config.fuse
+    points, colors, normals = columns["points"], columns["colors"], columns["normals"]
+    c_geo, num_consistent = columns["c_geo"], columns["num_consistent"]
+    if points is None:
+        points = np.zeros((0, 3))
+        colors = np.zeros((0, 3), np.uint8) if fuse.colors else None
+        normals = np.zeros((0, 3), np.float32) if fuse.normals else None
+        c_geo, num_consistent = np.zeros(0, np.float32), np.zeros(0, np.int32)
+    elif fuse.voxel_size_m is not None:
+        groups = VoxelGroups.of(columns["voxels"])
+        points = groups.mean(points)
+        colors = None if colors is None else np.rint(groups.mean(colors)).astype(np.uint8)
+        if normals is not None:
+            normals = groups.mean(normals)
+            length = np.linalg.norm(normals, axis=1, keepdims=True)
+            normals = (normals / np.where(length > 0, length, 1.0)).astype(np.float32)
+        c_geo = groups.mean(c_geo).astype(np.float32)
+        num_consistent = groups.max(num_consistent)
+    attributes = {"c_geo": c_geo, "num_consistent": num_consistent} if fuse.confidences else {}
+    return PlyCloud(points=points, colors=colors, normals=normals, attributes=attributes)
+
+
+def fuse_task(ctx: RunContext, tile: int, tile_id: str, views: tuple[int, ...], grid: dict,
+              *after) -> TaskReport:
+    """Write the PLY of tile ``tile_id``: the points of ``views`` in its core (atomically)."""
+    from pipeline.io.ply import write_ply
+
+    started, clock = time.time(), time.perf_counter()
+    store = RunStore(ctx.out)
+    if store.is_done("fuse", tile_id):
+        return _report("fuse", tile_id, started, clock, skipped=(tile_id,))
+    try:
+        cloud = _cloud(ctx, _tile_points(ctx, store, worker_scene(ctx), TileGrid.from_dict(grid),
+                                         tile, views))
+        path = tile_path(ctx.out, tile_id)
+        path.parent.mkdir(exist_ok=True)
+        write_ply(path, cloud)
+        store.mark_done("fuse", tile_id, {"num_points": len(cloud), "num_views": len(views)})
+    except Exception as exc:
+        log.warning("fuse of tile %s failed: %s", tile_id, exc)
+        store.mark_failed("fuse", tile_id, exc)
+        return _report("fuse", tile_id, started, clock, failed=(tile_id,))
+    return _report("fuse", tile_id, started, clock, computed=(tile_id,), num_points=len(cloud))
+
+
+# --- merge ------------------------------------------------------------------------------------
+def merge_task(ctx: RunContext, tile_ids: tuple[str, ...], *after) -> TaskReport:
+    """Stream the tile PLYs (plan order) into ``OUT/<merge.file_name>``, atomically."""
+    from pipeline.io.ply import PlyCloud, write_ply
+    from pipeline.io.ply_merge import merge_ply_files
+
+    started, clock = time.time(), time.perf_counter()
+    store = RunStore(ctx.out)
+    if store.is_done("merge", "run"):
+        return _report("merge", "merge", started, clock, skipped=("run",))
+    out = Path(ctx.out) / ctx.config.merge.file_name
+    try:
+        if tile_ids:
+            total = merge_ply_files([tile_path(ctx.out, t) for t in tile_ids], out,
+                                    comment=f"d2hc merged {len(tile_ids)} tiles")
+        else:  # no view kept a point
+            fuse = ctx.config.fuse
+            write_ply(out, PlyCloud(np.zeros((0, 3)),
+                                    colors=np.zeros((0, 3), np.uint8) if fuse.colors else None,
+                                    normals=np.zeros((0, 3), np.float32) if fuse.normals else None,
+                                    attributes={"c_geo": np.zeros(0, np.float32),
+                                                "num_consistent": np.zeros(0, np.int32)}
+                                    if fuse.confidences else {}))
+            total = 0
+        store.mark_done("merge", "run", {"num_points": total, "num_tiles": len(tile_ids),
+                                         "path": str(out)})
+    except Exception as exc:
+        store.mark_failed("merge", "run", exc)
+        return _report("merge", "merge", started, clock, failed=("run",))
+    return _report("merge", "merge", started, clock, computed=("run",), num_points=total)
+
+
+def reset_worker_caches() -> None:
+    """Forget the cached scene and estimator of this process (tests, benchmarks)."""
+    global _MODEL_LOADS
+    _SCENES.clear()
+    _ESTIMATORS.clear()
+    _MODEL_LOADS = 0
+
+
+__all__ = ["filter_task", "filter_view", "fuse_task", "infer_task", "make_tile_plan", "merge_task",
+           "reset_worker_caches", "tile_task", "verify_task", "worker_estimator", "worker_scene"]

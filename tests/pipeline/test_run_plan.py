@@ -1,0 +1,51 @@
+"""Planning and in-process execution of ``d2hc run``'s tasks (no cluster): dependencies,
+resources, and what happens to the tasks that wait for a failed one."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pipeline.config import load_run_config
+from pipeline.runner.execute import DependencyFailed, run_in_process
+from pipeline.runner.plan import RunContext, Task, TaskReport, plan_view_stages
+from pipeline.scene import Scene, View
+
+
+def test_plan_filter_waits_for_its_views_and_neighbours_infer_only():
+    neighbours = {0: (1,), 1: (0, 2), 2: (1,), 3: (4,), 4: (3,), 5: (4,)}
+    views = [View(f"{i:08d}", f"/x/{i}.jpg", 8, 8, np.eye(3), np.eye(4),
+                  neighbors=tuple((j, 1.0) for j in neighbours[i])) for i in range(6)]
+    scene = Scene("/x", "mvsnet", tuple(views))
+    config = load_run_config(None, ["cluster.infer_views_per_task=2",
+                                    "cluster.filter_views_per_task=2", "cluster.use_gpu=true"])
+    ctx = RunContext("/out", "/x", "/out/work", "s", "c", {}, config)
+    # views 0 and 1 were inferred by an earlier run: no task, no dependency
+    tasks = plan_view_stages(ctx, scene, [2, 3, 4, 5], range(6), "tok")
+    by_key = {t.key: t for t in tasks}
+    assert [t.key for t in tasks] == ["infer-000002-tok", "infer-000004-tok", "filter-000000-tok",
+                                      "filter-000002-tok", "filter-000004-tok"]
+    assert by_key["infer-000002-tok"].items == (2, 3)
+    assert all(t.resources == {"GPU": 1} for t in tasks if t.stage == "infer")
+    assert all(t.resources is None for t in tasks if t.stage == "filter")
+    assert by_key["filter-000000-tok"].deps == ("infer-000002-tok",)         # view 2 via 1
+    assert by_key["filter-000002-tok"].deps == ("infer-000002-tok", "infer-000004-tok")
+    assert by_key["filter-000004-tok"].deps == ("infer-000002-tok", "infer-000004-tok")  # 3
+
+
+def _ok(name, *after):
+    return TaskReport(stage="s", key=name, computed=(name,))
+
+
+def _fail(name, *after):
+    raise OSError(f"{name} cannot be written")
+
+
+def test_in_process_execution_skips_the_dependants_of_a_failed_task():
+    tasks = [Task("a", "s", ("a",), _ok, ("a",)), Task("b", "s", ("b",), _fail, ("b",)),
+             Task("c", "s", ("c",), _ok, ("c",), deps=("a",)),
+             Task("d", "s", ("d",), _ok, ("d",), deps=("a", "b"))]
+    outcomes = {o.task.key: o for o in run_in_process(tasks)}
+    assert outcomes["a"].report.computed == ("a",) and outcomes["c"].report.computed == ("c",)
+    assert isinstance(outcomes["b"].error, OSError)
+    assert isinstance(outcomes["d"].error, DependencyFailed)
+    assert "b failed (b cannot be written)" in str(outcomes["d"].error)

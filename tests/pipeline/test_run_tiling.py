@@ -1,0 +1,85 @@
+"""The tile, fuse and merge stages: a tiled run fuses exactly the points of an untiled one (no
+point lost or duplicated at tile borders), with and without voxel averaging; the merged PLY is
+the concatenation of the tile PLYs."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from pipeline.io.ply import read_ply
+from pipeline.io.ply_merge import read_ply_header
+from pipeline.runner import run_pipeline
+from pipeline.runner.tileplan import read_tile_plan, tile_path
+from run_helpers import run_config
+
+SYNC = "cluster.scheduler_address=synchronous"
+
+
+def _rows(cloud) -> np.ndarray:
+    """Points with colours and confidences as rows, sorted (order-free comparison)."""
+    table = np.column_stack([cloud.points, cloud.colors, cloud.attributes["c_geo"],
+                             cloud.attributes["num_consistent"]])
+    return table[np.lexsort(table.T[::-1])]
+
+
+@pytest.fixture()
+def retiled_copy(reference_run, tmp_path):
+    """A copy of the reference run and a function re-running its tile stage with settings."""
+    out = tmp_path / "out"
+    shutil.copytree(reference_run[0], out)
+    scene = json.loads((out / "run.json").read_text())["scene"]
+
+    def retile(*settings):
+        summary = run_pipeline(scene, out, run_config(SYNC, *settings), restart_from="tile")
+        assert summary.complete
+        return summary, read_ply(out / "merged.ply")
+    return out, retile
+
+
+def test_tiled_fusion_equals_untiled(reference_run, retiled_copy):
+    reference, ref_summary = reference_run
+    out, retile = retiled_copy
+    assert ref_summary.num_tiles == 1          # default target: the whole scene in one tile
+    untiled = read_ply(reference / "merged.ply")
+    summary, tiled = retile("tile.tile_size_m=40")
+    plan = read_tile_plan(out)
+    counts = [read_ply_header(tile_path(out, t.id)).count for t in plan.tiles]
+    assert summary.num_tiles == len(plan.tiles) >= 4 and sum(c > 0 for c in counts) >= 4
+    assert sum(counts) == len(tiled) == len(untiled)
+    rows = _rows(tiled)
+    np.testing.assert_array_equal(rows, _rows(untiled))
+    assert len(np.unique(tiled.points, axis=0)) == len(tiled)   # nothing twice at the borders
+    # each tile holds exactly the points of its core
+    for entry, count in zip(plan.tiles, counts):
+        if count:
+            points = read_ply(tile_path(out, entry.id)).points
+            assert (plan.grid.tile_of_points(points) == entry.index).all()
+
+
+def test_tiled_voxel_averaging_equals_untiled(reference_run, retiled_copy, run_scene):
+    out, retile = retiled_copy
+    voxel = 2 * run_scene[1]["gsd_m"]
+    one_summary, one_tile = retile(f"fuse.voxel_size_m={voxel}")
+    assert one_summary.num_tiles == 1
+    summary, tiled = retile(f"fuse.voxel_size_m={voxel}", "tile.tile_size_m=30")
+    assert summary.num_tiles >= 4
+    assert 0 < len(tiled) < 0.8 * reference_run[1].num_points   # voxels merge points
+    np.testing.assert_array_equal(_rows(tiled), _rows(one_tile))
+    frame = read_tile_plan(out).grid.frame
+    cells = np.floor(frame.to_ground(tiled.points) / voxel)
+    assert len(np.unique(cells, axis=0)) == len(tiled)        # one point per voxel
+
+
+def test_tile_size_from_target_points(retiled_copy):
+    out, retile = retiled_copy
+    summary, cloud = retile("tile.target_points_per_tile=4000")
+    plan = read_tile_plan(out)
+    assert len(plan.tiles) >= 3
+    assert plan.num_points == len(cloud)
+    # tiles stay near the target (the estimate assumes evenly spread points)
+    sizes = [read_ply_header(tile_path(out, t.id)).count for t in plan.tiles]
+    assert max(sizes) <= 4 * 4000
