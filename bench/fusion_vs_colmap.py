@@ -23,6 +23,11 @@ The two run alternately, so both see the same machine load. Both clouds are scor
 ``fusion.metrics.cloud_metrics`` against the scene's ``gt_points.ply`` at tau = multiples of
 the ground sample distance.
 
+On a shared, oversubscribed machine run with ``OMP_WAIT_POLICY=PASSIVE`` when torch has more
+than one thread: torch's OpenMP workers otherwise spin after every parallel operation and, on
+2 busy cores, made our filtering 3-60x slower (the filter's operations are small, and gain
+nothing from intra-op threads anyway; the pipeline parallelises over views).
+
 Goal (issue 4): ours >= 10x faster with an F-score at least as high at every tau.
 """
 
@@ -189,7 +194,8 @@ def main(argv=None) -> int:
           f"{config.sampling}, {args.neighbors} neighbours, device {args.device}, torch threads "
           f"{torch.get_num_threads()}; COLMAP: pycolmap {pycolmap.__version__} defaults, "
           f"num_threads {args.threads or -1}, normals from {args.colmap_normals} depth; "
-          f"{os.cpu_count()} CPUs, load average {load:.1f} while timing")
+          f"{os.cpu_count()} CPUs, load average {load:.1f} while timing, OMP_WAIT_POLICY "
+          f"{os.environ.get('OMP_WAIT_POLICY', 'unset')}")
     print(f"{'':8} {'wall s':>8} {'(min-max)':>13} {'points':>9}  " + "  ".join(
         f"{'F@' + format(m, 'g') + 'gsd':>10} {'P':>6} {'R':>6}" for m in args.taus_gsd))
     rows = (("COLMAP", colmap_median, colmap_s, colmap_m),

@@ -14,8 +14,10 @@ Three checks, each combined with the probability threshold ``prob_thresh`` (phi)
     needs ``C_geo >= tau * max(m, 1) / N``, i.e. the same mean c_ij per neighbour that could
     see it. The paper's rule assumes every neighbour can see the point (DTU, Tanks and Temples:
     neighbours around an object); in an aerial block a pixel lies inside half of its 10
-    neighbours' images on average and near the block's edge inside 2 or 3, where C_geo cannot
-    reach 1.8 with realistic depth noise (c_ij ~ 0.4 at 0.3 % noise). Occlusion, missing
+    neighbours' images on average (measured on the bench's 16-view survey) and near the
+    block's edge inside one to three, where with realistic depth noise C_geo cannot reach
+    1.8 (a matching neighbour gives c_ij ~ 0.5 at 0.3 % noise, where the lambda = 200 of the
+    paper's DTU setting weighs 0.42 % of depth difference like 0.84 px). Occlusion, missing
     depth and outliers in a neighbour do not lower the threshold.
 ``levels`` (the authors' released variant): level i (2..levels_max) passes neighbour j when
     ``xi_p < i * levels_pixel_step_px`` and ``xi_d < i * levels_rel_depth_step``; keep a pixel
@@ -27,7 +29,8 @@ Three checks, each combined with the probability threshold ``prob_thresh`` (phi)
 For every check the fused depth of a kept pixel is the mean of its own depth and its consistent
 neighbours' reprojected depths, and ``c_geo`` (with ``dynamic_lambda``) is reported as a
 confidence. Only candidate pixels (with depth and probability >= phi) are checked, as a
-compacted set, one neighbour at a time (``fusion.reprojection``); c_ij below e^-80 count as 0.
+compacted set, in blocks of pixels and neighbours (``fusion.reprojection``); c_ij below e^-80
+count as 0.
 Source maps are used as given: blank out their low-probability pixels (depth 0) before calling
 to exclude them.
 """
@@ -148,7 +151,7 @@ class Tally:
 
     ``like``: a tensor of the per-pixel shape, dtype and device (any shape S);
     ``num_neighbors``: N, how many neighbours will be added in all. ``add`` takes (G, *S) errors
-    of G neighbours (+inf, or >= 1e6, where a neighbour gives no reprojection) and returns
+    of G neighbours (+inf, or enormous, where a neighbour gives no reprojection) and returns
     their consistency, (G, *S) of 1.0 / 0.0.
     """
 

@@ -25,9 +25,10 @@ depth over the depth the point has in that neighbour). Hence
 one projection, one sample and a few multiply-adds per (pixel, neighbour). The camera chains
 (A, b, e) are composed in float64 and cast to the depth's dtype once per call; the per-pixel
 work runs in the depth's dtype (float32 follows float64 to 1e-4 in C_geo, tested) on a
-compacted 1-D set of pixels (``Pixels``), in blocks of neighbours (``Neighbours.blocks``: one
-at a time on the CPU where the pixel set is large, so the arrays stay in cache; all at once on
-a GPU, where each operation costs a kernel launch).
+compacted 1-D set of pixels (``Pixels``). On the CPU it goes in blocks of about
+``CPU_BLOCK_PAIRS`` (pixel, neighbour) pairs (``Pixels.chunks`` x ``Neighbours.blocks``: a
+chunk of pixels against one or a few neighbours), so that a block's arrays stay in cache; on a
+GPU all pairs go at once, as each operation costs a kernel launch.
 
 Sampling the neighbour's depth at q (``sampling``):
     ``bilinear``: bilinear over the four pixels around q, restricted to those on the surface
@@ -45,18 +46,21 @@ Sampling the neighbour's depth at q (``sampling``):
 sampler can read the map, in front of the camera, whatever the depth there.
 
 Invalid pairs (q behind the neighbour or off its map, no depth there, p' behind the reference)
-come out of the same arithmetic with both errors >= ``INVALID_ERROR`` (1e6): missing depth
-reads as a sentinel of 1e12, depths are clamped away from 0, and masks are 0.0 / 1.0 floats,
-because on the CPU a comparison costs about 5 float operations and ``torch.where`` about 25.
+come out of the same arithmetic, without a branch per element: missing depth reads as a
+sentinel of 1e12 (so |1 - k| > 1e7) and depths are clamped to at least 1e-9, which leaves such
+pairs with errors far beyond any tolerance (xi_d ~ |1 - k|, or xi_p ~ |1 - k| where the depth
+error is unobservable; only a neighbour whose centre nearly coincides with the point escapes
+this), so c_ij = 0. Masks inside are 0.0 / 1.0 floats: on the CPU a comparison costs about 5
+float operations and ``torch.where`` about 25. ``valid`` is computed explicitly only when asked
+for (the grid function ``reproject`` does).
 """
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from typing import Literal
-
-import functools
 
 import numpy as np
 import torch
@@ -70,8 +74,6 @@ NO_DEPTH = 1e12
 OFF_MAP = 2e12
 # Depths (q_z, d') are clamped to at least this, so points behind a camera give huge errors.
 MIN_DEPTH = 1e-9
-# Both errors are at or above this for invalid pairs (valid ones are pixels, or below 1).
-INVALID_ERROR = 1e6
 # On the CPU, (neighbours x pixels) blocks hold about this many pairs, so that the dozen
 # arrays of a block stay in the core's cache.
 CPU_BLOCK_PAIRS = 1 << 15
@@ -142,16 +144,17 @@ def pixel_coordinates(height: int, width: int, dtype: torch.dtype, device: torch
 class PairErrors:
     """A ``Pixels`` set through a block of G neighbours, each (G, P) in the depth's dtype.
 
-    Fields: ``reproj_error_px`` (xi_p) and ``rel_depth_error`` (xi_d), both >= ``INVALID_ERROR``
-    for invalid pairs; ``reprojected_depth`` d' (meaningless for invalid pairs); ``in_frame``
+    Fields: ``reproj_error_px`` (xi_p) and ``rel_depth_error`` (xi_d), enormous for invalid
+    pairs (module doc); ``reprojected_depth`` d' (meaningless for invalid pairs); ``in_frame``
     1.0 where q lies in front of the neighbour within the sampler's region (module doc), else
-    0.0, or None when not asked for.
+    0.0; ``valid`` bool (``Reprojection.valid``). The last two are None unless asked for.
     """
 
     reproj_error_px: torch.Tensor
     rel_depth_error: torch.Tensor
     reprojected_depth: torch.Tensor
     in_frame: torch.Tensor | None
+    valid: torch.Tensor | None
 
 
 def has_depth(depth: torch.Tensor) -> torch.Tensor:
@@ -225,7 +228,7 @@ class Neighbours:
         maps = torch.nn.functional.pad(src_depths, (1, 2, 1, 2), value=OFF_MAP)
         self.maps = torch.nan_to_num_(maps.reshape(-1), nan=NO_DEPTH, posinf=NO_DEPTH,
                                       neginf=NO_DEPTH)
-        # Index of padded pixel (0, 0), the first one on the map, in each neighbour's map.
+        # Index of image pixel (0, 0) (padded pixel (1, 1)) in each neighbour's part of maps.
         self.offsets = (torch.arange(num, device=src_depths.device) * self.map_size
                         + self.padded_width + 1).reshape(-1, 1)
 
@@ -241,9 +244,11 @@ class Neighbours:
         return (slice(j, min(j + size, len(self))) for j in range(0, len(self), size))
 
     def reproject(self, pixels: Pixels, block: slice, sampling: Sampling,
-                  surface_rel_depth: float, with_in_frame: bool = False) -> PairErrors:
+                  surface_rel_depth: float, with_in_frame: bool = False,
+                  with_valid: bool = False) -> PairErrors:
         """Errors of ``pixels`` through the neighbours of ``block`` (module doc)."""
         q = torch.matmul(self.projection[block], pixels.points)               # (G, 3, P)
+        valid = q[:, 2] > MIN_DEPTH if with_valid else None
         qz = q[:, 2].clamp_min_(MIN_DEPTH)
         inv_qz = qz.reciprocal()
         qx, qy = q[:, 0].mul_(inv_qz), q[:, 1].mul_(inv_qz)
@@ -252,11 +257,15 @@ class Neighbours:
             s, in_frame = self._nearest(offsets, qx, qy, with_in_frame)
         else:
             s, in_frame = self._bilinear(offsets, qx, qy, qz, surface_rel_depth, with_in_frame)
+        if valid is not None:
+            valid &= s < NO_DEPTH / 2
         one_minus_k = torch.rsub(s.mul_(inv_qz), 1)
         e = self.epipoles[block]
         ex, ey, ez = e[:, 0], e[:, 1], e[:, 2]                                  # (G, 1) each
         depth_to_centre = ez - pixels.depth                                    # e_z - D
         reprojected = torch.addcmul(pixels.depth, one_minus_k, depth_to_centre)
+        if valid is not None:
+            valid &= reprojected > MIN_DEPTH
         scale = one_minus_k.abs_()                                             # |1 - k|
         if all(self.spread_is_constant[block]):
             reproj_error = scale * torch.hypot(ex, ey)
@@ -266,7 +275,7 @@ class Neighbours:
         reproj_error.div_(reprojected.clamp_min(MIN_DEPTH))
         rel_depth_error = depth_to_centre.abs_().mul_(pixels.inv_depth).mul_(scale)
         return PairErrors(reproj_error_px=reproj_error, rel_depth_error=rel_depth_error,
-                          reprojected_depth=reprojected, in_frame=in_frame)
+                          reprojected_depth=reprojected, in_frame=in_frame, valid=valid)
 
     def _nearest(self, offsets: torch.Tensor, qx: torch.Tensor, qy: torch.Tensor,
                  with_in_frame: bool):
@@ -328,8 +337,9 @@ def reproject(ref_depth: torch.Tensor, ref_K, ref_cam_from_world, src_depths: to
     neighbours = Neighbours(src_depths, ref_K, ref_cam_from_world, src_K, src_cam_from_world)
     pixels = Pixels.of(ref_depth, has_depth(ref_depth))
     num, (height, width) = len(neighbours), ref_depth.shape
-    pair = neighbours.reproject(pixels, slice(0, num), sampling, surface_rel_depth)
-    ok = (pair.reproj_error_px < INVALID_ERROR) & (pair.rel_depth_error < INVALID_ERROR)
+    pair = neighbours.reproject(pixels, slice(0, num), sampling, surface_rel_depth,
+                                with_valid=True)
+    ok = pair.valid
     valid = torch.zeros((num, height * width), dtype=torch.bool, device=ref_depth.device)
     valid[:, pixels.index] = ok
     inf = float("inf")

@@ -107,6 +107,17 @@ class AnalyticScene:
         R, t = self.cam_from_world[view, :3, :3], self.cam_from_world[view, :3, 3]
         return (R.T @ (cam - t[:, None])).T
 
+    def num_framing_views(self, view: int, sources) -> np.ndarray:
+        """(H, W) how many ``sources`` hold each pixel's surface point within their pixel
+        centres, in front of the camera, visible or not."""
+        world = self.world_points(view)
+        count = np.zeros(len(world), dtype=int)
+        for j in sources:
+            pix, z = project(self.K[j], self.cam_from_world[j], world)
+            count += ((pix[:, 0] >= 0) & (pix[:, 0] <= WIDTH - 1) & (pix[:, 1] >= 0)
+                      & (pix[:, 1] <= HEIGHT - 1) & (z > 0))
+        return count.reshape(HEIGHT, WIDTH)
+
     def num_seeing_views(self, view: int, sources) -> np.ndarray:
         """(H, W) how many ``sources`` see each pixel's surface point: unoccluded, inside the
         image, and sampled by that view's depth map (its nearest pixel shows the same face, so

@@ -105,6 +105,9 @@ def test_probability_threshold_drops_confident_geometry():
     assert bool(kept[:, column >= WIDTH // 2].all())
     assert not bool(kept[:, column < WIDTH // 2].any())
     assert bool((result.fused_depth[~result.mask] == 0).all())
+    # Pixels below phi are not checked at all: no confidence either.
+    assert bool((result.c_geo[:, : WIDTH // 2] == 0).all())
+    assert bool((result.num_consistent[:, : WIDTH // 2] == 0).all())
 
 
 def errors(*pairs):
@@ -196,8 +199,68 @@ def test_cuda_matches_cpu():
     assert torch.allclose(gpu.c_geo.cpu(), cpu.c_geo, atol=1e-5)
 
 
+def test_in_frame_scaling_asks_each_framing_neighbour_for_tau_over_n():
+    # Ten neighbours; per pixel (column) how many hold it in their image (m) and what they
+    # give. Threshold tau * max(m, 1) / 10 = 0.18 * max(m, 1); the paper's rule needs 1.8.
+    e = math.exp
+    cases = [  # (xi_p of the valid neighbours, m, kept with scaling)
+        ([0.5, 0.5], 2, True),             # C = 2 e^-0.5 = 1.213 >= 0.36
+        ([1.5] * 5, 5, True),              # C = 5 e^-1.5 = 1.116 >= 0.9
+        ([2.0] * 5, 5, False),             # C = 5 e^-2 = 0.677 < 0.9
+        ([], 0, False),                    # nothing in frame: C = 0 < 0.18
+        ([0.5, 0.5], 10, False),           # 8 of 10 occluded or wrong: 1.213 < 1.8
+        ([1.5], 1, True),                  # one neighbour: e^-1.5 = 0.223 >= 0.18
+        ([1.8], 1, False),                 # e^-1.8 = 0.165 < 0.18
+    ]
+    xi_p = torch.full((10, 1, len(cases)), math.inf, dtype=torch.float64)
+    in_frame = torch.zeros((10, 1, len(cases)), dtype=torch.bool)
+    for col, (errors, m, _) in enumerate(cases):
+        xi_p[:len(errors), 0, col] = torch.tensor(errors, dtype=torch.float64)
+        in_frame[:m, 0, col] = True
+    xi_d = torch.where(torch.isinf(xi_p), math.inf, 0.0)
+    scaled = check_consistency(xi_p, xi_d, FilterConfig(dynamic_tau_scaling="in_frame"),
+                               in_frame=in_frame)
+    paper = check_consistency(xi_p, xi_d, FilterConfig())
+    expected_c = [sum(e(-x) for x in errors) for errors, _, _ in cases]
+    assert torch.allclose(scaled.c_geo[0], torch.tensor(expected_c, dtype=torch.float64),
+                          atol=1e-12)
+    assert scaled.passes[0].tolist() == [kept for _, _, kept in cases]
+    assert not bool(paper.passes.any())
+    with pytest.raises(ValueError, match="in_frame"):
+        check_consistency(xi_p, xi_d, FilterConfig(dynamic_tau_scaling="in_frame"))
+
+
+@pytest.mark.parametrize("error, kept_at_the_sides", [(0.0, True), (0.0003, True),
+                                                      (0.001, False)])
+def test_in_frame_scaling_keeps_the_image_sides_seen_by_one_neighbour(error, kept_at_the_sides):
+    # Sources at x = +1 m and -1 m: reference columns 0..4 lie outside the first one's image,
+    # 35..39 outside the second's. There C_geo = c = exp(-(5 e / (1 + e) + 200 e)) of one
+    # neighbour against tau * 1 / 2 = 0.9; in between 2 c against 1.8, as in the paper.
+    ref, src, src_K, src_T, offsets = rig((error, error))
+    c = expected_c(error, DISPARITY_PX)
+    scaled = filter_depth(ref, None, K, np.eye(4), src, src_K, src_T,
+                          FilterConfig(dynamic_tau_scaling="in_frame"))
+    paper = filter_depth(ref, None, K, np.eye(4), src, src_K, src_T, FilterConfig())
+    sides = torch.zeros(WIDTH, dtype=torch.bool)
+    sides[:5] = sides[35:] = True
+    assert torch.allclose(scaled.c_geo[:, sides], torch.tensor(c, dtype=torch.float64),
+                          atol=1e-9)
+    assert bool((scaled.mask[:, sides] == kept_at_the_sides).all())
+    assert not bool(paper.mask[:, sides].any())
+    assert bool((scaled.mask[:, ~sides] == (2 * c >= 1.8)).all())
+    assert torch.equal(scaled.mask[:, ~sides], paper.mask[:, ~sides])
+    if kept_at_the_sides:   # mean of Z and the one neighbour's Z (1 + e)
+        assert torch.allclose(scaled.fused_depth[:, sides],
+                              torch.tensor(PLANE_Z * (1 + error / 2), dtype=torch.float64),
+                              rtol=1e-12)
+
+
 def test_config_rejects_unknown_check_and_bad_values():
     with pytest.raises(ValueError, match="check"):
         FilterConfig(check="median")
     with pytest.raises(ValueError, match="dynamic_tau"):
         FilterConfig(dynamic_tau=0)
+    with pytest.raises(ValueError, match="dynamic_tau_scaling"):
+        FilterConfig(dynamic_tau_scaling="visible")
+    with pytest.raises(ValueError, match="sampling"):
+        FilterConfig(sampling="cubic")

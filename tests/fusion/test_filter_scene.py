@@ -64,9 +64,33 @@ def test_dynamic_keeps_two_view_pixels_that_fixed_drops(analytic_scene):
     assert np.concatenate(two_view["fixed"]).mean() <= 0.3
 
 
-def test_outliers_are_removed_and_the_fused_cloud_is_precise(analytic_scene):
+def test_in_frame_scaling_keeps_pixels_that_every_framing_neighbour_sees(analytic_scene):
+    scaled = filter_all(analytic_scene, analytic_scene.depth,
+                        FilterConfig(dynamic_tau_scaling="in_frame"))
+    paper = filter_all(analytic_scene, analytic_scene.depth, FilterConfig())
+    all_see, only_one = [], {"scaled": [], "paper": []}
+    for v in range(len(scaled)):
+        sources = [j for j in range(len(scaled)) if j != v]
+        seen = analytic_scene.num_seeing_views(v, sources)
+        framed = analytic_scene.num_framing_views(v, sources)
+        # C_geo ~ seen >= tau * framed / 4 wherever every neighbour framing the point sees it.
+        every = (seen == framed) & (framed >= 1)
+        all_see.append(scaled[v].mask.numpy()[every])
+        one = every & (framed == 1)
+        only_one["scaled"].append(scaled[v].mask.numpy()[one])
+        only_one["paper"].append(paper[v].mask.numpy()[one])
+    assert np.concatenate(all_see).mean() >= 0.99
+    # At the sides of the block: seen by the one neighbour that frames them (measured: 853
+    # pixels); the paper's rule needs 1.8 and drops them all.
+    assert len(np.concatenate(only_one["paper"])) > 500
+    assert np.concatenate(only_one["scaled"]).mean() >= 0.99
+    assert not np.concatenate(only_one["paper"]).any()
+
+
+@pytest.mark.parametrize("scaling", ["none", "in_frame"])
+def test_outliers_are_removed_and_the_fused_cloud_is_precise(analytic_scene, scaling):
     depths, is_outlier = with_outliers(analytic_scene, 0.10)
-    results = filter_all(analytic_scene, depths, FilterConfig())
+    results = filter_all(analytic_scene, depths, FilterConfig(dynamic_tau_scaling=scaling))
     masks = np.stack([r.mask.numpy() for r in results])
     assert masks[is_outlier].mean() <= 0.05
 

@@ -26,7 +26,8 @@ def synth_scene(tmp_path_factory):
     return scene, [read_depth_gt(v) for v in scene.views], read_ply(root / "gt_points.ply"), meta
 
 
-def test_synth_outliers_removed_and_cloud_precise(synth_scene):
+@pytest.mark.parametrize("scaling", ["none", "in_frame"])
+def test_synth_outliers_removed_and_cloud_precise(synth_scene, scaling):
     scene, gt_depths, gt_cloud, meta = synth_scene
     rng = np.random.default_rng(0)
     depths, outliers = [], []
@@ -44,7 +45,7 @@ def test_synth_outliers_removed_and_cloud_precise(synth_scene):
                               torch.stack([depths[j] for j in src]),
                               np.stack([scene.views[j].K for j in src]),
                               np.stack([scene.views[j].cam_from_world for j in src]),
-                              FilterConfig())
+                              FilterConfig(dynamic_tau_scaling=scaling))
         kept_outliers.append(result.mask.numpy()[outliers[i]])
         parts.append(view_points(result, view.K, view.cam_from_world, view_index=i))
     assert np.concatenate(kept_outliers).mean() <= 0.05
