@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import logging
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -38,6 +38,21 @@ def checkpoint_path(config: ModelSection) -> Path:
         where = "model.checkpoint" if config.checkpoint else "the shipped weights"
         raise FileNotFoundError(f"{where}: checkpoint {path} does not exist")
     return path
+
+
+def resolve_estimator(config: ModelSection) -> ModelSection:
+    """The model section to run: the network, unless it has no weights to load.
+
+    With ``estimator = network``, no ``checkpoint`` and no shipped weights file (the shipped
+    model is still training), the classical plane sweep runs instead, with a warning. An
+    explicit ``checkpoint`` that is missing stays an error (``checkpoint_path``).
+    """
+    if config.estimator == "network" and config.checkpoint is None and not DEFAULT_WEIGHTS.is_file():
+        log.warning("no shipped weights at %s yet: using the classical plane sweep "
+                    "(model.estimator=planesweep); pass model.checkpoint=FILE to run the network",
+                    DEFAULT_WEIGHTS)
+        return replace(config, estimator="planesweep")
+    return config
 
 
 @dataclass(frozen=True)

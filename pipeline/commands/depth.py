@@ -31,7 +31,9 @@ def colorize(values: np.ndarray, low: float, high: float, colormap: int,
 
 
 def run(args: argparse.Namespace) -> int:
-    from pipeline.inference import DepthInferencer
+    from dataclasses import replace
+
+    from pipeline.inference import DepthInferencer, resolve_estimator
     from pipeline.readers import read_scene
 
     overrides = list(args.set or [])
@@ -42,6 +44,7 @@ def run(args: argparse.Namespace) -> int:
     if args.max_size:
         overrides.append(f"scene.max_size_px={args.max_size}")
     config = load_run_config(args.config, overrides)
+    config = replace(config, model=resolve_estimator(config.model))
     scene = read_scene(args.scene, work_dir=args.out, max_size=config.scene.max_size_px,
                        multiple=config.scene.size_multiple)
     index = scene.index_of(args.view)

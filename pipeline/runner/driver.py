@@ -25,7 +25,7 @@ import socket
 import time
 import uuid
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -171,8 +171,10 @@ def prepare_run(scene_path: str | os.PathLike, out: str | os.PathLike, config: R
     Raises ``IncompatibleStoreError`` when the store was made with inputs this config changes
     and ``restart_from`` does not cover them, and ValueError when another driver is running.
     """
+    from pipeline.inference import resolve_estimator
     from pipeline.readers import read_scene
 
+    config = replace(config, model=resolve_estimator(config.model))
     out, scene_path = Path(out).resolve(), Path(scene_path).resolve()
     state = read_run_state(out) if out.exists() else None
     if driver_alive(state):

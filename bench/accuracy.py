@@ -1,0 +1,96 @@
+"""Accuracy of the shipped model against the plane-sweep baseline on held-out synthetic scenes.
+
+Run: ``.venv/bin/python bench/accuracy.py [--seeds 5000 5001] [--views 12] [--size 384x288]
+[--checkpoint model/weights/d2hc_aerial.pt] [--work /tmp/d2hc_accuracy]``
+
+Both estimators run through the product's own pipeline (``run_pipeline``: infer, dynamic
+filter, tiles, fusion, merge) at the issue's test setting: D=128 in inverse depth, 4 source
+views, images 384x288 or larger, scene seeds never used in training (training uses 1000+,
+validation 9000+). Printed side by side, per scene and pooled:
+- before filtering, the share of valid pixels within 1% relative depth error (and 0.5%, 2%);
+- after dynamic filtering and fusion, the F-score at tau = 1 ground sample distance.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from fusion.metrics import cloud_metrics, depth_metrics
+from pipeline.config import load_run_config
+from pipeline.image_io import read_depth_gt
+from pipeline.io.ply import read_ply
+from pipeline.readers import read_scene
+from pipeline.runner import run_pipeline
+from pipeline.store import RunStore
+from pipeline.synth import synthesize_scene
+
+
+def evaluate(scene_dir: Path, run_dir: Path, overrides: list[str]) -> dict:
+    config = load_run_config(None, ["model.depth.num_depths=128", "model.depth.spacing=inverse_depth",
+                                    "model.num_source_views=4", "cluster.scheduler_address=synchronous",
+                                    *overrides])
+    summary = run_pipeline(scene_dir, run_dir, config)
+    scene = read_scene(scene_dir)
+    store = RunStore.open(run_dir)
+    preds, gts = [], []
+    for i, view in enumerate(scene.views):
+        preds.append(store.read("depth", i).ravel())
+        gts.append(read_depth_gt(view).ravel())
+    depth = depth_metrics(np.concatenate(preds), np.concatenate(gts))
+    gsd = json.loads((scene_dir / "synth_meta.json").read_text())["gsd_m"]
+    cloud = cloud_metrics(read_ply(summary.merged).points, read_ply(scene_dir / "gt_points.ply").points,
+                          [gsd])
+    at_gsd = cloud["per_tau"][0]
+    return {"within_0.5pct": depth["within_0.5pct"], "within_1pct": depth["within_1pct"],
+            "within_2pct": depth["within_2pct"], "f_1gsd": at_gsd["f_score"],
+            "precision_1gsd": at_gsd["precision"], "recall_1gsd": at_gsd["recall"],
+            "points": summary.num_points, "seconds": summary.elapsed_s}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[5000, 5001])
+    parser.add_argument("--views", type=int, default=12)
+    parser.add_argument("--size", default="384x288")
+    parser.add_argument("--checkpoint", default=None, help="default: the shipped weights")
+    parser.add_argument("--work", type=Path, default=Path("/tmp/d2hc_accuracy"))
+    args = parser.parse_args()
+    logging.basicConfig(level=logging.WARNING)
+    size = tuple(int(v) for v in args.size.lower().split("x"))
+    network = ["model.estimator=network"] + ([f"model.checkpoint={args.checkpoint}"] if args.checkpoint else [])
+    estimators = {"planesweep": ["model.estimator=planesweep"], "network": network}
+    rows = []
+    for seed in args.seeds:
+        scene_dir = args.work / f"scene_{seed}_{args.views}v_{size[0]}x{size[1]}"
+        if not (scene_dir / "synth_meta.json").is_file():
+            synthesize_scene(scene_dir, args.views, size=size, seed=seed)
+        for name, overrides in estimators.items():
+            run_dir = args.work / f"run_{seed}_{name}"
+            shutil.rmtree(run_dir, ignore_errors=True)
+            rows.append((seed, name, evaluate(scene_dir, run_dir, overrides)))
+            print(seed, name, json.dumps(rows[-1][2]), flush=True)
+    print(f"\n{'seed':>6} {'estimator':>11} {'<0.5%':>7} {'<1%':>7} {'<2%':>7} {'F@1GSD':>7} {'P':>6} {'R':>6}")
+    for seed, name, m in rows:
+        print(f"{seed:>6} {name:>11} {m['within_0.5pct']:>7.3f} {m['within_1pct']:>7.3f} "
+              f"{m['within_2pct']:>7.3f} {m['f_1gsd']:>7.3f} {m['precision_1gsd']:>6.3f} {m['recall_1gsd']:>6.3f}")
+    for name in estimators:
+        sel = [m for _, n, m in rows if n == name]
+        print(f"{'mean':>6} {name:>11} {np.mean([m['within_0.5pct'] for m in sel]):>7.3f} "
+              f"{np.mean([m['within_1pct'] for m in sel]):>7.3f} {np.mean([m['within_2pct'] for m in sel]):>7.3f} "
+              f"{np.mean([m['f_1gsd'] for m in sel]):>7.3f}")
+    net = [m for _, n, m in rows if n == "network"]
+    ps = [m for _, n, m in rows if n == "planesweep"]
+    d1 = np.mean([m["within_1pct"] for m in net]) - np.mean([m["within_1pct"] for m in ps])
+    df = np.mean([m["f_1gsd"] for m in net]) - np.mean([m["f_1gsd"] for m in ps])
+    print(f"\nnetwork - planesweep: within 1% {d1:+.3f} (target >= +0.15, network >= 0.75); "
+          f"F@1GSD {df:+.3f} (target >= +0.10)")
+
+
+if __name__ == "__main__":
+    main()
