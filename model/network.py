@@ -25,17 +25,24 @@ from model.warping import HomographyWarper
 SIZE_MULTIPLE = 4
 
 
-def check_inputs(images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor) -> None:
-    """Raise ValueError unless the shapes agree and H, W are multiples of 4."""
+def check_views(images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor) -> None:
+    """Raise ValueError unless images (B, V, 3, H, W), K (B, V, 3, 3) and cam_from_world
+    (B, V, 4, 4) agree, with V >= 2 (a reference and at least one source)."""
     if images.ndim != 5 or images.shape[2] != 3:
         raise ValueError(f"images must be (B, V, 3, H, W), got {tuple(images.shape)}")
-    B, V, _, H, W = images.shape
+    B, V = images.shape[:2]
     if V < 2:
         raise ValueError(f"need a reference and at least one source view, got V={V}")
     if tuple(K.shape) != (B, V, 3, 3) or tuple(cam_from_world.shape) != (B, V, 4, 4):
         raise ValueError(f"for images {tuple(images.shape)} expected K {(B, V, 3, 3)} and "
                          f"cam_from_world {(B, V, 4, 4)}, got {tuple(K.shape)} and "
                          f"{tuple(cam_from_world.shape)}")
+
+
+def check_inputs(images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor) -> None:
+    """``check_views``, and H, W multiples of 4 (the U-Net pools twice)."""
+    check_views(images, K, cam_from_world)
+    H, W = images.shape[-2:]
     if H % SIZE_MULTIPLE or W % SIZE_MULTIPLE:
         raise ValueError(f"image size {W}x{H} is not supported: width and height must be multiples "
                          f"of {SIZE_MULTIPLE} (e.g. {W - W % SIZE_MULTIPLE}x{H - H % SIZE_MULTIPLE}); "

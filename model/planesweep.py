@@ -52,6 +52,7 @@ import torch
 import torch.nn.functional as F
 
 from model.inference import DepthEstimate
+from model.network import check_views
 from model.streaming import StreamingArgmax
 from model.warping import HomographyWarper
 
@@ -312,15 +313,8 @@ class _ParabolaRefiner:
 
 
 def _check_inputs(images, K, cam_from_world, depth_hypotheses) -> None:
-    if images.ndim != 5 or images.shape[2] != 3:
-        raise ValueError(f"images must be (B, V, 3, H, W), got {tuple(images.shape)}")
-    B, V = images.shape[:2]
-    if V < 2:
-        raise ValueError(f"need a reference and at least one source view, got V={V}")
-    if tuple(K.shape) != (B, V, 3, 3) or tuple(cam_from_world.shape) != (B, V, 4, 4):
-        raise ValueError(f"for images {tuple(images.shape)} expected K {(B, V, 3, 3)} and "
-                         f"cam_from_world {(B, V, 4, 4)}, got {tuple(K.shape)} and "
-                         f"{tuple(cam_from_world.shape)}")
+    check_views(images, K, cam_from_world)
+    B = images.shape[0]
     if depth_hypotheses.ndim != 2 or depth_hypotheses.shape[0] != B or depth_hypotheses.shape[1] < 2:
         raise ValueError(f"depth_hypotheses must be (B={B}, D), got {tuple(depth_hypotheses.shape)}")
 
