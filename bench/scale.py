@@ -9,8 +9,10 @@ For each scene size N (synthetic surveys, cached in ``--cache``), in one invocat
    fuse phase and the whole run (sum over its phases). Utilisation = sum of all task seconds
    / (task slots x wall).
 2. ``--restart-from fuse`` on fresh workers: peak resident memory of the worker processes
-   while they only verify the store, fuse and merge (ru_maxrss; it includes the ~0.3 GB of
-   imported libraries; the peak after verifying, before the first fuse task, is shown too).
+   while they only verify the store, fuse and merge (VmHWM of each worker's own address
+   space; it includes the ~0.3 GB of imported libraries; the peak after verifying, before the
+   first fuse task, is shown too). Not ``ru_maxrss``: a spawned worker inherits its parent's,
+   so it would report this driver's peak.
    The tile size is fixed by ``--points-per-tile``, so this stays flat as N grows.
 3. ``--restart-from filter`` with 1 worker, then with ``--workers``: wall time of the filter
    and the fuse phases, and the speed-up ratio.

@@ -49,7 +49,19 @@ def _worker_name() -> str:
 
 
 def _peak_rss_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
+    """Peak resident memory of this process's own address space, MiB.
+
+    Linux: ``VmHWM`` of /proc/self/status. Not ``ru_maxrss``: that survives ``execve``, so a
+    worker spawned by a large driver process reports the driver's peak, not its own.
+    """
+    try:
+        with open("/proc/self/status") as status:
+            for line in status:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0  # kB
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux, else bytes
 
 
 def _report(stage: str, key: str, started: float, clock: float, **fields) -> TaskReport:

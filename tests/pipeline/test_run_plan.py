@@ -49,3 +49,26 @@ def test_in_process_execution_skips_the_dependants_of_a_failed_task():
     assert isinstance(outcomes["b"].error, OSError)
     assert isinstance(outcomes["d"].error, DependencyFailed)
     assert "b failed (b cannot be written)" in str(outcomes["d"].error)
+
+
+def _child_peak_mb(queue) -> None:
+    from pipeline.runner.stages import _peak_rss_mb
+
+    queue.put(_peak_rss_mb())
+
+
+def test_task_peak_memory_is_the_workers_own_not_its_spawning_parents():
+    """Worker processes are spawned by the driver; a large driver must not inflate their
+    reported peak (ru_maxrss survives execve, VmHWM does not)."""
+    import multiprocessing
+
+    ballast = np.ones(600 << 17)          # 600 MiB touched in this (the parent) process
+    ballast[::4096] = 2.0
+    context = multiprocessing.get_context("spawn")
+    queue = context.Queue()
+    child = context.Process(target=_child_peak_mb, args=(queue,))
+    child.start()
+    child_peak = queue.get(timeout=120)
+    child.join()
+    del ballast
+    assert 10 < child_peak < 450, child_peak   # the child's interpreter + numpy + torch imports
