@@ -1,7 +1,8 @@
 """Accuracy of the shipped model against the plane-sweep baseline on held-out synthetic scenes.
 
 Run: ``.venv/bin/python bench/accuracy.py [--seeds 5000 5001] [--views 12] [--size 384x288]
-[--checkpoint model/weights/d2hc_aerial.pt] [--work /tmp/d2hc_accuracy]``
+[--checkpoint model/weights/d2hc_aerial.pt] [--work /tmp/d2hc_accuracy] [--set KEY=VALUE ...]
+[--estimators planesweep network]``
 
 Both estimators run through the product's own pipeline (``run_pipeline``: infer, dynamic
 filter, tiles, fusion, merge) at the issue's test setting: D=128 in inverse depth, 4 source
@@ -60,11 +61,17 @@ def main() -> None:
     parser.add_argument("--size", default="384x288")
     parser.add_argument("--checkpoint", default=None, help="default: the shipped weights")
     parser.add_argument("--work", type=Path, default=Path("/tmp/d2hc_accuracy"))
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="a run-config override for both estimators (e.g. model.prob_radius=1)")
+    parser.add_argument("--estimators", nargs="+", choices=("planesweep", "network"),
+                        default=["planesweep", "network"])
     args = parser.parse_args()
     logging.basicConfig(level=logging.WARNING)
     size = tuple(int(v) for v in args.size.lower().split("x"))
     network = ["model.estimator=network"] + ([f"model.checkpoint={args.checkpoint}"] if args.checkpoint else [])
-    estimators = {"planesweep": ["model.estimator=planesweep"], "network": network}
+    estimators = {"planesweep": ["model.estimator=planesweep", *args.set],
+                  "network": network + args.set}
+    estimators = {name: estimators[name] for name in args.estimators}
     rows = []
     for seed in args.seeds:
         scene_dir = args.work / f"scene_{seed}_{args.views}v_{size[0]}x{size[1]}"
@@ -86,6 +93,8 @@ def main() -> None:
               f"{np.mean([m['f_1gsd'] for m in sel]):>7.3f}")
     net = [m for _, n, m in rows if n == "network"]
     ps = [m for _, n, m in rows if n == "planesweep"]
+    if not (net and ps):
+        return
     d1 = np.mean([m["within_1pct"] for m in net]) - np.mean([m["within_1pct"] for m in ps])
     df = np.mean([m["f_1gsd"] for m in net]) - np.mean([m["f_1gsd"] for m in ps])
     print(f"\nnetwork - planesweep: within 1% {d1:+.3f} (target >= +0.15, network >= 0.75); "

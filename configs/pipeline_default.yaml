@@ -21,6 +21,9 @@ model:
     spacing: inverse_depth
   # Source views per reference view (its best-ranked neighbours in the pair list).
   num_source_views: 4
+  # Network: probability = softmax mass of the winner and this many hypotheses on each side
+  # (0 = the winner's own probability, as in the paper).
+  prob_radius: 0
   # auto (CUDA when present), cpu or cuda.
   device: auto
   # torch intra-op threads per process; 0 = the cores of the worker (all cores outside Dask).

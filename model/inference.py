@@ -20,13 +20,16 @@ class DepthEstimate:
 
 @torch.inference_mode()
 def estimate_depth(net: DHRMVSNet, images: torch.Tensor, K: torch.Tensor,
-                   cam_from_world: torch.Tensor, depth_hypotheses: torch.Tensor) -> DepthEstimate:
+                   cam_from_world: torch.Tensor, depth_hypotheses: torch.Tensor,
+                   prob_radius: int = 0) -> DepthEstimate:
     """Step through ``depth_hypotheses`` (B, D) keeping only LSTM state and a running arg-max.
 
-    Peak memory is independent of D. Inputs as ``DHRMVSNet.forward``.
+    Peak memory is independent of D. Inputs as ``DHRMVSNet.forward``. ``prob_radius`` r: the
+    probability is the softmax mass of the winner and the r hypotheses on each side of it
+    (0: the winner's own, the paper's).
     """
     context = net.prepare(images, K, cam_from_world)
-    states, winner = None, StreamingArgmax()
+    states, winner = None, StreamingArgmax(prob_radius)
     for i in range(depth_hypotheses.shape[1]):
         logit, states = net.step(context, depth_hypotheses[:, i], states)
         winner.update(logit, depth_hypotheses[:, i])

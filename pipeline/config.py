@@ -51,12 +51,21 @@ class ModelSection:
     """Number and spacing of depth hypotheses over each view's range."""
     num_source_views: int = 4
     """Source views per reference view (its best-ranked neighbours)."""
+    prob_radius: int = 0
+    """Network: the probability map is the softmax mass of the winner and this many depth
+    hypotheses on each side of it (0 = the winner's own probability, as in the paper)."""
     device: Literal["auto", "cpu", "cuda"] = "auto"
     """auto = CUDA when present, else CPU."""
     torch_threads: int = 0
     """torch intra-op threads per process; 0 = all cores (inside Dask: cores per worker)."""
     planesweep: PlaneSweepConfig = field(default_factory=PlaneSweepConfig)
     """Settings of the plane-sweep estimator (used when estimator = planesweep)."""
+
+    def __post_init__(self) -> None:
+        if self.num_source_views < 1:
+            raise ValueError(f"model.num_source_views must be >= 1, got {self.num_source_views}")
+        if self.prob_radius < 0:
+            raise ValueError(f"model.prob_radius must be >= 0, got {self.prob_radius}")
 
 
 @dataclass(frozen=True)

@@ -111,7 +111,8 @@ class DepthInferencer:
         hyp = self.config.depth.hypotheses(batch.depth_min, batch.depth_max).float()
         if self.net is not None:
             from model.inference import estimate_depth
-            est = estimate_depth(self.net, batch.images, batch.K, batch.cam_from_world, hyp)
+            est = estimate_depth(self.net, batch.images, batch.K, batch.cam_from_world, hyp,
+                                 self.config.prob_radius)
         else:
             from model.planesweep import plane_sweep_depth
             est = plane_sweep_depth(batch.images, batch.K, batch.cam_from_world, hyp,

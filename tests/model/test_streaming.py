@@ -26,6 +26,29 @@ def test_streaming_matches_full_softmax(scale):
     assert torch.isfinite(prob).all()
 
 
+@pytest.mark.parametrize("radius", [1, 2, 4])
+@pytest.mark.parametrize("scale", [1.0, 30.0, 1e4])
+def test_streaming_mass_around_the_winner_matches_full_softmax(radius, scale):
+    """With a radius, the probability is the softmax mass of the winner and the ``radius``
+    hypotheses on each side (fewer at the ends of the sweep)."""
+    g = torch.Generator().manual_seed(1)
+    logits = torch.randn(2, 13, 4, 5, generator=g) * scale
+    logits[0, 0, 0, 0] = logits[0, :, 0, 0].max() + 1.0      # winner at the first step
+    logits[0, 12, 0, 1] = logits[0, :, 0, 1].max() + 1.0     # winner at the last step
+    values = torch.linspace(1.0, 9.0, 13).expand(2, 13).contiguous()
+    acc = StreamingArgmax(radius=radius)
+    for i in range(13):
+        acc.update(logits[:, i], values[:, i])
+    value, prob = acc.result()
+    full = torch.softmax(logits.double(), dim=1)
+    best = full.argmax(dim=1, keepdim=True)
+    steps = torch.arange(13).view(1, -1, 1, 1)
+    expected = (full * ((steps - best).abs() <= radius)).sum(dim=1)
+    assert torch.equal(value, values[0][best[:, 0]])
+    assert torch.allclose(prob.double(), expected, rtol=1e-5, atol=1e-7)
+    assert (prob >= 1.0 / acc.sum_exp - 1e-6).all()    # never below the winner's own
+
+
 def test_streaming_per_pixel_values():
     acc = StreamingArgmax()
     logits = torch.tensor([[[0.0, 5.0]]]), torch.tensor([[[3.0, 1.0]]])
