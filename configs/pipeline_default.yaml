@@ -24,6 +24,9 @@ model:
   # Network: probability = softmax mass of the winner and this many hypotheses on each side
   # (0 = the winner's own probability, as in the paper).
   prob_radius: 0
+  # Network: none (the winner's depth, the paper) or local_mean (probability-weighted mean depth
+  # of the hypotheses within prob_radius of the winner; needs prob_radius >= 1).
+  refinement: none
   # auto (CUDA when present), cpu or cuda.
   device: auto
   # torch intra-op threads per process; 0 = the cores of the worker (all cores outside Dask).

@@ -21,15 +21,16 @@ class DepthEstimate:
 @torch.inference_mode()
 def estimate_depth(net: DHRMVSNet, images: torch.Tensor, K: torch.Tensor,
                    cam_from_world: torch.Tensor, depth_hypotheses: torch.Tensor,
-                   prob_radius: int = 0) -> DepthEstimate:
+                   prob_radius: int = 0, local_mean: bool = False) -> DepthEstimate:
     """Step through ``depth_hypotheses`` (B, D) keeping only LSTM state and a running arg-max.
 
     Peak memory is independent of D. Inputs as ``DHRMVSNet.forward``. ``prob_radius`` r: the
     probability is the softmax mass of the winner and the r hypotheses on each side of it
-    (0: the winner's own, the paper's).
+    (0: the winner's own, the paper's); ``local_mean``: the depth is the probability-weighted
+    mean of those hypotheses instead of the winner's (``model.streaming``).
     """
     context = net.prepare(images, K, cam_from_world)
-    states, winner = None, StreamingArgmax(prob_radius)
+    states, winner = None, StreamingArgmax(prob_radius, local_mean)
     for i in range(depth_hypotheses.shape[1]):
         logit, states = net.step(context, depth_hypotheses[:, i], states)
         winner.update(logit, depth_hypotheses[:, i])

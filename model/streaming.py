@@ -5,9 +5,10 @@ the value at the arg-max. The winner's softmax probability is exp(l_win - m) / s
 
 With ``radius`` r > 0 the probability reported is the softmax mass of the winner and the r
 hypotheses on each side of it, sum_{|i - win| <= r} exp(l_i - m) / s (MVSNet's confidence sums
-the probability around the winner the same way). It needs the last r logits (a ring buffer, so
-memory is O(r), not O(D)) for the hypotheses before a new winner, and adds the r after it as
-they come.
+the probability around the winner the same way). With ``local_mean`` the value reported is the
+probability-weighted mean of the values in that window (a sub-hypothesis refinement of the
+winner). Both need the last r logits (and values), kept in a ring buffer, for the hypotheses
+before a new winner, and add the r after it as they come: memory is O(r), not O(D).
 """
 
 from __future__ import annotations
@@ -18,14 +19,18 @@ import torch
 class StreamingArgmax:
     """Accumulates ``update(logit (B, H, W), value (B,) or (B, H, W))`` over depth steps."""
 
-    def __init__(self, radius: int = 0):
+    def __init__(self, radius: int = 0, local_mean: bool = False):
         if radius < 0:
             raise ValueError(f"StreamingArgmax: radius must be >= 0, got {radius}")
-        self.radius = radius
+        if local_mean and radius == 0:
+            raise ValueError("StreamingArgmax: local_mean needs a radius >= 1")
+        self.radius, self.local_mean = radius, local_mean
         self.running_max: torch.Tensor | None = None
         self.sum_exp: torch.Tensor | None = None
-        self.near_exp: torch.Tensor | None = None    # sum of exp(l_i - m) within the radius
-        self.recent: torch.Tensor | None = None      # (radius, B, H, W) ring of the last logits
+        self.near_exp: torch.Tensor | None = None     # sum of exp(l_i - m) within the radius
+        self.near_value: torch.Tensor | None = None   # sum of exp(l_i - m) v_i within the radius
+        self.recent: torch.Tensor | None = None       # (radius, B, H, W) ring of the last logits
+        self.recent_values: torch.Tensor | None = None
         self.best_value: torch.Tensor | None = None
         self.best_index: torch.Tensor | None = None
         self.steps = 0
@@ -43,6 +48,9 @@ class StreamingArgmax:
                 self.near_exp = torch.ones_like(logit)
                 self.recent = torch.full((self.radius, *logit.shape), -torch.inf,
                                          dtype=logit.dtype, device=logit.device)
+            if self.local_mean:
+                self.near_value = value.clone()
+                self.recent_values = torch.zeros_like(self.recent)
         else:
             new_max = torch.maximum(self.running_max, logit)
             self.sum_exp = self.sum_exp * torch.exp(self.running_max - new_max) + torch.exp(logit - new_max)
@@ -50,23 +58,30 @@ class StreamingArgmax:
             if self.radius:
                 # a new winner: itself plus the ring (the r steps before it); else add this
                 # step when it lies within r after the winner (m is then unchanged)
-                before = torch.exp(self.recent - logit).sum(dim=0).add_(1.0)
-                after = (self.steps - self.best_index <= self.radius).to(logit.dtype)
-                self.near_exp = torch.where(
-                    better, before, self.near_exp + after * torch.exp(logit - self.running_max))
+                weights = torch.exp(self.recent - logit)
+                after = (self.steps - self.best_index <= self.radius).to(logit.dtype) \
+                    * torch.exp(logit - self.running_max)
+                self.near_exp = torch.where(better, weights.sum(dim=0).add_(1.0),
+                                            self.near_exp + after)
+                if self.local_mean:
+                    before = (weights * self.recent_values).sum(dim=0).add_(value)
+                    self.near_value = torch.where(better, before, self.near_value + after * value)
             self.best_value = torch.where(better, value, self.best_value)
             self.best_index = torch.where(better, torch.full_like(self.best_index, self.steps),
                                           self.best_index)
             self.running_max = new_max
         if self.radius:
             self.recent[self.steps % self.radius] = logit
+        if self.local_mean:
+            self.recent_values[self.steps % self.radius] = value
         self.steps += 1
 
     def result(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """(value at the arg-max (B, H, W), its softmax probability, or the mass within the
-        radius (B, H, W))."""
+        """(the value at the arg-max, or the local mean; the winner's softmax probability, or
+        the mass within the radius), each (B, H, W)."""
         if self.running_max is None:
             raise RuntimeError("StreamingArgmax.result() called before any update()")
+        value = self.near_value / self.near_exp if self.local_mean else self.best_value
         if self.radius:
-            return self.best_value, (self.near_exp / self.sum_exp).clamp_(max=1.0)
-        return self.best_value, 1.0 / self.sum_exp
+            return value, (self.near_exp / self.sum_exp).clamp_(max=1.0)
+        return value, 1.0 / self.sum_exp

@@ -106,13 +106,14 @@ class DepthInferencer:
             self.net, self.metadata = None, {"estimator": "planesweep"}
 
     def infer(self, scene: Scene, index: int) -> tuple[np.ndarray, np.ndarray]:
-        """Depth (H, W) and winner probability (H, W) of view ``index``, float32 numpy."""
+        """Depth (H, W) and probability (H, W) of view ``index``, float32 numpy."""
         batch = view_batch(scene, index, self.config.num_source_views, self.device)
         hyp = self.config.depth.hypotheses(batch.depth_min, batch.depth_max).float()
         if self.net is not None:
             from model.inference import estimate_depth
             est = estimate_depth(self.net, batch.images, batch.K, batch.cam_from_world, hyp,
-                                 self.config.prob_radius)
+                                 self.config.prob_radius,
+                                 self.config.refinement == "local_mean")
         else:
             from model.planesweep import plane_sweep_depth
             est = plane_sweep_depth(batch.images, batch.K, batch.cam_from_world, hyp,

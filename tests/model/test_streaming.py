@@ -48,6 +48,15 @@ def test_streaming_mass_around_the_winner_matches_full_softmax(radius, scale):
     assert torch.allclose(prob.double(), expected, rtol=1e-5, atol=1e-7)
     assert (prob >= 1.0 / acc.sum_exp - 1e-6).all()    # never below the winner's own
 
+    refined = StreamingArgmax(radius=radius, local_mean=True)
+    for i in range(13):
+        refined.update(logits[:, i], values[:, i])
+    mean, prob_again = refined.result()
+    window = full * ((steps - best).abs() <= radius)
+    expected_mean = (window * values.view(2, 13, 1, 1)).sum(dim=1) / window.sum(dim=1)
+    assert torch.allclose(mean.double(), expected_mean, rtol=1e-5)
+    assert torch.equal(prob_again, prob)
+
 
 def test_streaming_per_pixel_values():
     acc = StreamingArgmax()
