@@ -23,3 +23,39 @@ def test_an_explicit_missing_checkpoint_is_an_error_not_a_fallback(tmp_path):
     assert config.estimator == "network"
     with pytest.raises(FileNotFoundError, match="model.checkpoint"):
         inference.checkpoint_path(config)
+
+
+def test_prob_radius_and_local_mean_refinement_reach_the_depth_maps(run_scene, tmp_path):
+    """Same view, same weights: the mass around the winner is at least the winner's own
+    probability, and the refined depth stays between the winner's neighbouring hypotheses."""
+    import dataclasses
+
+    import numpy as np
+    import torch
+
+    from model.config import ModelConfig
+    from model.network import DHRMVSNet
+    from pipeline.checkpoints import save_checkpoint
+    from pipeline.readers import read_scene
+    from model.hypotheses import DepthSampling
+
+    torch.manual_seed(0)
+    weights = tmp_path / "net.pt"
+    save_checkpoint(weights, DHRMVSNet(ModelConfig()))
+    scene = read_scene(run_scene[0])
+    base = ModelSection(checkpoint=str(weights), depth=DepthSampling(16, "inverse_depth"),
+                        num_source_views=2, device="cpu", torch_threads=1)
+    depth0, prob0 = inference.DepthInferencer(base).infer(scene, 3)
+    wide = dataclasses.replace(base, prob_radius=1)
+    depth1, prob1 = inference.DepthInferencer(wide).infer(scene, 3)
+    refined = dataclasses.replace(wide, refinement="local_mean")
+    depth2, prob2 = inference.DepthInferencer(refined).infer(scene, 3)
+    assert np.array_equal(depth0, depth1)
+    assert (prob1 >= prob0 - 1e-6).all() and (prob1 > prob0 + 1e-3).mean() > 0.5
+    assert np.array_equal(prob1, prob2)
+    assert not np.array_equal(depth2, depth0)
+    # the local mean lies within one hypothesis step of the winner
+    view = scene.views[3]
+    steps = base.depth.hypotheses(torch.tensor([view.depth_min]), torch.tensor([view.depth_max]))[0]
+    spacing = torch.diff(steps).max().item()
+    assert np.abs(depth2 - depth0).max() <= spacing + 1e-4
