@@ -43,6 +43,15 @@ def test_two_step_training_smoke_run_writes_checkpoint_curve_and_usable_model(tm
     assert 0.0 <= history["val"][-1]["within_1pct"] <= 1.0
     net, meta = load_model(tmp_path / "run" / "last.pt")
     assert meta["steps"] == 2 and net.regularizer.cost_skip is not None
+    # export: the weights alone, as shipped, load into the same network
+    shipped = tmp_path / "shipped.pt"
+    assert main(["train", "--out", str(tmp_path / "run"), "--export", str(shipped)]) == 0
+    exported = read_checkpoint(shipped)
+    assert "extra" not in exported and exported["metadata"]["steps"] == 2
+    again, _ = load_model(shipped)
+    for key, value in net.state_dict().items():
+        assert torch.equal(value, again.state_dict()[key]), key
+    assert shipped.stat().st_size < (tmp_path / "run" / "last.pt").stat().st_size / 2
 
 
 def test_resume_continues_exactly(tmp_path):
