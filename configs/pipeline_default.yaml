@@ -22,11 +22,11 @@ model:
   # Source views per reference view (its best-ranked neighbours in the pair list).
   num_source_views: 4
   # Network: probability = softmax mass of the winner and this many hypotheses on each side
-  # (0 = the winner's own probability, as in the paper).
-  prob_radius: 0
+  # (0 = the winner's own probability, as in the paper; 1 measured better, model/weights/README.md).
+  prob_radius: 1
   # Network: none (the winner's depth, the paper) or local_mean (probability-weighted mean depth
   # of the hypotheses within prob_radius of the winner; needs prob_radius >= 1).
-  refinement: none
+  refinement: local_mean
   # auto (CUDA when present), cpu or cuda.
   device: auto
   # torch intra-op threads per process; 0 = the cores of the worker (all cores outside Dask).

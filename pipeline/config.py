@@ -51,10 +51,10 @@ class ModelSection:
     """Number and spacing of depth hypotheses over each view's range."""
     num_source_views: int = 4
     """Source views per reference view (its best-ranked neighbours)."""
-    prob_radius: int = 0
+    prob_radius: int = 1
     """Network: the probability map is the softmax mass of the winner and this many depth
     hypotheses on each side of it (0 = the winner's own probability, as in the paper)."""
-    refinement: Literal["none", "local_mean"] = "none"
+    refinement: Literal["none", "local_mean"] = "local_mean"
     """Network: none (the winner's depth, as in the paper) or local_mean (the probability-
     weighted mean depth of the hypotheses within prob_radius of the winner)."""
     device: Literal["auto", "cpu", "cuda"] = "auto"

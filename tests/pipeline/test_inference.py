@@ -44,7 +44,8 @@ def test_prob_radius_and_local_mean_refinement_reach_the_depth_maps(run_scene, t
     save_checkpoint(weights, DHRMVSNet(ModelConfig()))
     scene = read_scene(run_scene[0])
     base = ModelSection(checkpoint=str(weights), depth=DepthSampling(16, "inverse_depth"),
-                        num_source_views=2, device="cpu", torch_threads=1)
+                        num_source_views=2, device="cpu", torch_threads=1, prob_radius=0,
+                        refinement="none")
     depth0, prob0 = inference.DepthInferencer(base).infer(scene, 3)
     wide = dataclasses.replace(base, prob_radius=1)
     depth1, prob1 = inference.DepthInferencer(wide).infer(scene, 3)
