@@ -73,6 +73,7 @@ def main(argv: list[str] | None = None) -> int:
     from pipeline.config import load_run_config
     from pipeline.io.ply import read_ply
     from pipeline.runner import run_pipeline
+    from pipeline.store import IncompatibleStoreError
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s",
                         datefmt="%H:%M:%S")
@@ -83,7 +84,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.fresh:
         shutil.rmtree(run_dir, ignore_errors=True)
     config = load_run_config(None, demo_overrides(args.depths, args.workers))
-    summary = run_pipeline(scene, run_dir, config, progress=sys.stderr.isatty())
+    try:
+        summary = run_pipeline(scene, run_dir, config, progress=sys.stderr.isatty())
+    except IncompatibleStoreError:   # an earlier demo, with other weights or settings
+        log.info("%s was made by an earlier demo with other weights or settings: redoing it",
+                 run_dir)
+        summary = run_pipeline(scene, run_dir, config, restart_from="infer",
+                               progress=sys.stderr.isatty())
     print(format_summary(summary))
     if summary.merged is None or summary.num_points == 0:
         print("demo: no merged cloud to evaluate")
