@@ -44,18 +44,13 @@ def save_checkpoint(path: str | os.PathLike, net: DHRMVSNet, metadata: dict | No
     os.replace(tmp, path)
 
 
-def export_weights(training_state: str | os.PathLike, out: str | os.PathLike,
+def export_weights(checkpoint: str | os.PathLike, out: str | os.PathLike,
                    metadata: dict | None = None) -> dict:
-    """Write the weights of a training state (``d2hc train``'s ``last.pt``) to ``out`` without
-    the optimizer and RNG state, with its metadata plus ``metadata``; returns the metadata."""
-    data = read_checkpoint(training_state)
-    if not (isinstance(data, dict) and data.get("format") == FORMAT):
-        raise ValueError(f"{training_state}: not a {FORMAT} file (export takes d2hc train's "
-                         "last.pt)")
-    config = build_dataclass(ModelConfig, data["model_config"], where=f"{training_state}:model_config")
-    net = DHRMVSNet(config)
-    net.load_state_dict(data["state_dict"])
-    merged = {**data.get("metadata", {}), **(metadata or {})}
+    """Write the weights of ``checkpoint`` (``d2hc train``'s ``last.pt``, or a released one) to
+    ``out`` in our format, without training state, with its metadata plus ``metadata``;
+    returns the metadata written."""
+    net, found = load_model(checkpoint)
+    merged = {**found, **(metadata or {})}
     save_checkpoint(out, net, metadata=merged)
     return merged
 
