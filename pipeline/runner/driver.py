@@ -272,25 +272,21 @@ def _verify(phases: _Phases) -> None:
     if damaged:
         log.warning("%d views had missing or corrupt chunks and are redone: %s", len(damaged),
                     damaged[:20])
-    for tile_id in store.done_keys("fuse"):
-        record = store.done_record("fuse", tile_id) or {}
+    def ply_matches(path: Path, stage: str, key: str) -> bool:   # the count its marker holds
         try:
-            ok = read_ply_header(tile_path(run.ctx.out, tile_id)).count == record.get("num_points")
+            count = read_ply_header(path).count
         except (OSError, ValueError):
-            ok = False
-        if not ok:
+            return False
+        return count == (store.done_record(stage, key) or {}).get("num_points")
+
+    for tile_id in store.done_keys("fuse"):
+        if not ply_matches(tile_path(run.ctx.out, tile_id), "fuse", tile_id):
             log.warning("tile %s: its PLY is missing or damaged; it is fused again", tile_id)
             store.forget("fuse", tile_id)
-    if store.is_done("merge", "run"):
-        merged = Path(run.ctx.out) / run.ctx.config.merge.file_name
-        record = store.done_record("merge", "run") or {}
-        try:
-            ok = read_ply_header(merged).count == record.get("num_points")
-        except (OSError, ValueError):
-            ok = False
-        if not ok:
-            log.warning("%s is missing or damaged; it is merged again", merged)
-            store.forget("merge", "run")
+    merged = Path(run.ctx.out) / run.ctx.config.merge.file_name
+    if store.is_done("merge", "run") and not ply_matches(merged, "merge", "run"):
+        log.warning("%s is missing or damaged; it is merged again", merged)
+        store.forget("merge", "run")
 
 
 def _view_phase(phases: _Phases) -> None:
