@@ -24,9 +24,10 @@ model:
   # Network: probability = softmax mass of the winner and this many hypotheses on each side
   # (0 = the winner's own probability, as in the paper; 1 measured better, model/weights/README.md).
   prob_radius: 1
-  # Network: none (the winner's depth, the paper) or local_mean (probability-weighted mean depth
-  # of the hypotheses within prob_radius of the winner; needs prob_radius >= 1).
-  refinement: local_mean
+  # Network: none (the winner's depth, the paper), local_mean (probability-weighted mean depth
+  # of the hypotheses within prob_radius of the winner; needs prob_radius >= 1) or parabola
+  # (vertex of the parabola through the logits at the winner and its two neighbours).
+  refinement: parabola
   # auto (CUDA when present), cpu or cuda.
   device: auto
   # torch intra-op threads per process; 0 = the cores of the worker (all cores outside Dask).

@@ -53,7 +53,7 @@ import torch.nn.functional as F
 
 from model.inference import DepthEstimate
 from model.network import check_views
-from model.streaming import StreamingArgmax
+from model.streaming import ParabolaRefiner, StreamingArgmax
 from model.warping import HomographyWarper
 
 _INSIDE_MASK = 1.0 - 1e-3     # warped ones-mask above this: all four bilinear taps inside
@@ -274,44 +274,6 @@ class _PeakMass:
         return torch.where(ok, self.near / torch.where(ok, self.total, 1.0), 0.0).clamp(0.0, 1.0)
 
 
-class _ParabolaRefiner:
-    """Tracks the scores at the running winner and its neighbouring hypotheses along the sweep."""
-
-    def __init__(self):
-        self.prev = self.left = self.centre = self.right = None
-
-    def update(self, score: torch.Tensor, best_index: torch.Tensor, step: int) -> None:
-        """After ``StreamingArgmax.update`` of step ``step`` with this ``score`` (B, H, W)."""
-        missing = torch.full_like(score, float("nan"))
-        if self.prev is None:
-            self.left, self.centre, self.right = missing, score, missing.clone()
-        else:
-            new_best = best_index == step
-            self.right = torch.where(best_index == step - 1, score, self.right)
-            self.left = torch.where(new_best, self.prev, self.left)
-            self.centre = torch.where(new_best, score, self.centre)
-            self.right = torch.where(new_best, missing, self.right)
-        self.prev = score
-
-    def refine(self, best_index: torch.Tensor, depth_hypotheses: torch.Tensor) -> torch.Tensor:
-        """Depth (B, H, W) at the vertex of the parabola, within half a step of the winner;
-        the winner's own depth where a neighbour is missing (first or last hypothesis)."""
-        curvature = self.left - 2 * self.centre + self.right
-        ok = torch.isfinite(curvature) & (curvature < 0)
-        safe = torch.where(ok, curvature, torch.full_like(curvature, -1.0))
-        offset = torch.where(ok, (self.left - self.right) / (2 * safe),
-                             torch.zeros_like(curvature)).clamp(-0.5, 0.5)
-        B, D = depth_hypotheses.shape
-        hyp = depth_hypotheses.to(offset.dtype)
-
-        def at(index):
-            return hyp.gather(1, index.clamp(0, D - 1).reshape(B, -1)).view_as(offset)
-
-        centre = at(best_index)
-        toward = torch.where(offset >= 0, at(best_index + 1), at(best_index - 1))
-        return centre + offset.abs() * (toward - centre)
-
-
 def _check_inputs(images, K, cam_from_world, depth_hypotheses) -> None:
     check_views(images, K, cam_from_world)
     B = images.shape[0]
@@ -342,7 +304,7 @@ def plane_sweep_depth(images: torch.Tensor, K: torch.Tensor, cam_from_world: tor
     winner = StreamingArgmax()
     mass = _PeakMass(config.confidence_radius_px, config.confidence_max_steps) if shift \
         else _PeakMass(radius=0.0, max_steps=0)
-    refiner = _ParabolaRefiner() if config.refinement == "parabola" else None
+    refiner = ParabolaRefiner() if config.refinement == "parabola" else None
     for i in range(depth_hypotheses.shape[1]):
         depth = depth_hypotheses[:, i]
         warped = warper(src_with_mask, depth)

@@ -9,6 +9,9 @@ the probability around the winner the same way). With ``local_mean`` the value r
 probability-weighted mean of the values in that window (a sub-hypothesis refinement of the
 winner). Both need the last r logits (and values), kept in a ring buffer, for the hypotheses
 before a new winner, and add the r after it as they come: memory is O(r), not O(D).
+
+``ParabolaRefiner`` is the other sub-hypothesis refinement: the vertex of the parabola through
+the scores (logits) at the winner and its two neighbours, with O(1) memory in D.
 """
 
 from __future__ import annotations
@@ -85,3 +88,46 @@ class StreamingArgmax:
         if self.radius:
             return value, (self.near_exp / self.sum_exp).clamp_(max=1.0)
         return value, 1.0 / self.sum_exp
+
+
+class ParabolaRefiner:
+    """Sub-hypothesis depth from the parabola through the scores at the winner and its two
+    neighbours; tracks those three scores along the sweep (memory O(1) in D).
+
+    Any score whose arg-max is the winner works: ZNCC for the plane sweep, logits (log-
+    probabilities up to a constant) for the network.
+    """
+
+    def __init__(self):
+        self.prev = self.left = self.centre = self.right = None
+
+    def update(self, score: torch.Tensor, best_index: torch.Tensor, step: int) -> None:
+        """After ``StreamingArgmax.update`` of step ``step`` with this ``score`` (B, H, W)."""
+        missing = torch.full_like(score, float("nan"))
+        if self.prev is None:
+            self.left, self.centre, self.right = missing, score, missing.clone()
+        else:
+            new_best = best_index == step
+            self.right = torch.where(best_index == step - 1, score, self.right)
+            self.left = torch.where(new_best, self.prev, self.left)
+            self.centre = torch.where(new_best, score, self.centre)
+            self.right = torch.where(new_best, missing, self.right)
+        self.prev = score
+
+    def refine(self, best_index: torch.Tensor, depth_hypotheses: torch.Tensor) -> torch.Tensor:
+        """Depth (B, H, W) at the vertex of the parabola, within half a step of the winner;
+        the winner's own depth where a neighbour is missing (first or last hypothesis)."""
+        curvature = self.left - 2 * self.centre + self.right
+        ok = torch.isfinite(curvature) & (curvature < 0)
+        safe = torch.where(ok, curvature, torch.full_like(curvature, -1.0))
+        offset = torch.where(ok, (self.left - self.right) / (2 * safe),
+                             torch.zeros_like(curvature)).clamp(-0.5, 0.5)
+        B, D = depth_hypotheses.shape
+        hyp = depth_hypotheses.to(offset.dtype)
+
+        def at(index):
+            return hyp.gather(1, index.clamp(0, D - 1).reshape(B, -1)).view_as(offset)
+
+        centre = at(best_index)
+        toward = torch.where(offset >= 0, at(best_index + 1), at(best_index - 1))
+        return centre + offset.abs() * (toward - centre)

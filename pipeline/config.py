@@ -54,9 +54,10 @@ class ModelSection:
     prob_radius: int = 1
     """Network: the probability map is the softmax mass of the winner and this many depth
     hypotheses on each side of it (0 = the winner's own probability, as in the paper)."""
-    refinement: Literal["none", "local_mean"] = "local_mean"
-    """Network: none (the winner's depth, as in the paper) or local_mean (the probability-
-    weighted mean depth of the hypotheses within prob_radius of the winner)."""
+    refinement: Literal["none", "local_mean", "parabola"] = "parabola"
+    """Network: none (the winner's depth, as in the paper), local_mean (the probability-
+    weighted mean depth of the hypotheses within prob_radius of the winner) or parabola (the
+    vertex of the parabola through the logits at the winner and its two neighbours)."""
     device: Literal["auto", "cpu", "cuda"] = "auto"
     """auto = CUDA when present, else CPU."""
     torch_threads: int = 0
@@ -69,8 +70,9 @@ class ModelSection:
             raise ValueError(f"model.num_source_views must be >= 1, got {self.num_source_views}")
         if self.prob_radius < 0:
             raise ValueError(f"model.prob_radius must be >= 0, got {self.prob_radius}")
-        if self.refinement not in ("none", "local_mean"):
-            raise ValueError(f"model.refinement must be none or local_mean, got {self.refinement!r}")
+        if self.refinement not in ("none", "local_mean", "parabola"):
+            raise ValueError("model.refinement must be none, local_mean or parabola, got "
+                             f"{self.refinement!r}")
         if self.refinement == "local_mean" and self.prob_radius < 1:
             raise ValueError("model.refinement = local_mean needs model.prob_radius >= 1 (the "
                              "hypotheses on each side of the winner it averages)")

@@ -113,7 +113,7 @@ class DepthInferencer:
             from model.inference import estimate_depth
             est = estimate_depth(self.net, batch.images, batch.K, batch.cam_from_world, hyp,
                                  self.config.prob_radius,
-                                 self.config.refinement == "local_mean")
+                                 self.config.refinement)
         else:
             from model.planesweep import plane_sweep_depth
             est = plane_sweep_depth(batch.images, batch.K, batch.cam_from_world, hyp,

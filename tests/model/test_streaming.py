@@ -7,7 +7,7 @@ from model.config import ModelConfig
 from model.hypotheses import DepthSampling
 from model.inference import estimate_depth
 from model.network import DHRMVSNet
-from model.streaming import StreamingArgmax
+from model.streaming import ParabolaRefiner, StreamingArgmax
 
 
 @pytest.mark.parametrize("scale", [1.0, 30.0, 1e4])
@@ -58,6 +58,34 @@ def test_streaming_mass_around_the_winner_matches_full_softmax(radius, scale):
     assert torch.equal(prob_again, prob)
 
 
+def _refine(scores: torch.Tensor, hyp: torch.Tensor) -> torch.Tensor:
+    """Stream ``scores`` (B, D, H, W) through StreamingArgmax + ParabolaRefiner."""
+    winner, refiner = StreamingArgmax(), ParabolaRefiner()
+    for i in range(scores.shape[1]):
+        winner.update(scores[:, i], hyp[:, i])
+        refiner.update(scores[:, i], winner.best_index, i)
+    return refiner.refine(winner.best_index, hyp)
+
+
+def test_parabola_refinement_finds_the_vertex_between_hypotheses():
+    """Logits that are an exact parabola in the hypothesis index, peaking at a non-integer
+    index c, are refined to the depth at c (hypotheses uniform in depth, so linear in index)."""
+    hyp = torch.linspace(10.0, 20.0, 11)[None]                   # 1 m steps
+    peaks = torch.tensor([3.0, 3.3, 4.49, 6.5 - 1e-3, 7.8]).view(1, 1, 1, -1)
+    index = torch.arange(11.0).view(1, -1, 1, 1)
+    logits = -2.5 * (index - peaks) ** 2 + 40.0
+    refined = _refine(logits, hyp)
+    assert torch.allclose(refined[0, 0], 10.0 + peaks.flatten(), atol=1e-4)
+
+
+def test_parabola_refinement_keeps_the_winner_at_the_ends_of_the_sweep():
+    hyp = torch.linspace(10.0, 20.0, 11)[None]
+    index = torch.arange(11.0).view(1, -1, 1, 1)
+    peaks = torch.tensor([-0.4, 10.3]).view(1, 1, 1, -1)       # outside the sampled range
+    refined = _refine(-(index - peaks) ** 2, hyp)
+    assert refined[0, 0].tolist() == [10.0, 20.0]
+
+
 def test_streaming_per_pixel_values():
     acc = StreamingArgmax()
     logits = torch.tensor([[[0.0, 5.0]]]), torch.tensor([[[3.0, 1.0]]])
@@ -85,3 +113,17 @@ def test_estimate_depth_equals_argmax_of_training_logits():
     expected_depth = torch.gather(hyp[:, :, None, None].expand_as(logits), 1, full.argmax(1, keepdim=True))[:, 0]
     assert torch.allclose(est.depth, expected_depth)
     assert torch.allclose(est.prob, full.max(dim=1).values, atol=1e-5)
+
+    # parabola refinement: the vertex through the winner's and its neighbours' training logits
+    refined = estimate_depth(net, images, K, T, hyp, refinement="parabola")
+    best = full.argmax(1, keepdim=True)
+    pick = lambda k: torch.gather(logits, 1, k.clamp(0, 11))[:, 0]
+    left, centre, right = pick(best - 1), pick(best), pick(best + 1)
+    inner = (best[:, 0] > 0) & (best[:, 0] < 11) & (left - 2 * centre + right < 0)
+    offset = torch.where(inner, (left - right) / (2 * (left - 2 * centre + right)), 0.0).clamp(-0.5, 0.5)
+    toward = torch.gather(hyp[:, :, None, None].expand_as(logits), 1,
+                          (best + torch.where(offset >= 0, 1, -1)[:, None]).clamp(0, 11))[:, 0]
+    expected_refined = expected_depth + offset.abs() * (toward - expected_depth)
+    assert torch.allclose(refined.depth, expected_refined, rtol=1e-4)
+    assert (refined.depth != est.depth).any()
+    assert torch.equal(refined.prob, est.prob)

@@ -25,9 +25,9 @@ def test_an_explicit_missing_checkpoint_is_an_error_not_a_fallback(tmp_path):
         inference.checkpoint_path(config)
 
 
-def test_prob_radius_and_local_mean_refinement_reach_the_depth_maps(run_scene, tmp_path):
+def test_prob_radius_and_refinements_reach_the_depth_maps(run_scene, tmp_path):
     """Same view, same weights: the mass around the winner is at least the winner's own
-    probability, and the refined depth stays between the winner's neighbouring hypotheses."""
+    probability, and each refined depth stays between the winner's neighbouring hypotheses."""
     import dataclasses
 
     import numpy as np
@@ -51,12 +51,17 @@ def test_prob_radius_and_local_mean_refinement_reach_the_depth_maps(run_scene, t
     depth1, prob1 = inference.DepthInferencer(wide).infer(scene, 3)
     refined = dataclasses.replace(wide, refinement="local_mean")
     depth2, prob2 = inference.DepthInferencer(refined).infer(scene, 3)
+    vertex = dataclasses.replace(wide, refinement="parabola")
+    depth3, prob3 = inference.DepthInferencer(vertex).infer(scene, 3)
     assert np.array_equal(depth0, depth1)
     assert (prob1 >= prob0 - 1e-6).all() and (prob1 > prob0 + 1e-3).mean() > 0.5
-    assert np.array_equal(prob1, prob2)
-    assert not np.array_equal(depth2, depth0)
-    # the local mean lies within one hypothesis step of the winner
+    assert np.array_equal(prob1, prob2) and np.array_equal(prob1, prob3)
+    assert not np.array_equal(depth2, depth0) and not np.array_equal(depth3, depth0)
+    assert not np.array_equal(depth3, depth2)
+    # the local mean lies within one hypothesis step of the winner, the vertex within half
+    # of the larger of the two steps beside it
     view = scene.views[3]
     steps = base.depth.hypotheses(torch.tensor([view.depth_min]), torch.tensor([view.depth_max]))[0]
     spacing = torch.diff(steps).max().item()
     assert np.abs(depth2 - depth0).max() <= spacing + 1e-4
+    assert np.abs(depth3 - depth0).max() <= spacing / 2 + 1e-4

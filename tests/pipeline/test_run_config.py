@@ -60,7 +60,10 @@ def test_sections_validate_their_values():
     with pytest.raises(ConfigError, match="unknown key"):
         load_run_config(None, ["fuse.voxel=1"])
     with pytest.raises(ValueError, match="local_mean needs model.prob_radius >= 1"):
-        load_run_config(None, ["model.prob_radius=0"])   # refinement local_mean by default
+        load_run_config(None, ["model.prob_radius=0", "model.refinement=local_mean"])
+    assert load_run_config(None, ["model.prob_radius=0"]).model.refinement == "parabola"
+    with pytest.raises(ValueError, match=r"refinement: expected one of \[.none., .local_mean., .parabola.\]"):
+        load_run_config(None, ["model.refinement=quadratic"])
     with pytest.raises(ValueError, match="prob_radius must be >= 0"):
         load_run_config(None, ["model.prob_radius=-1"])
     config = load_run_config(None, ["tile.tile_size_m=25", "filter.prob_thresh=0.2"])
