@@ -2,7 +2,7 @@
 
 Run: ``.venv/bin/python bench/accuracy.py [--seeds 5000 5001] [--views 12] [--size 384x288]
 [--checkpoint model/weights/d2hc_aerial.pt] [--work /tmp/d2hc_accuracy] [--set KEY=VALUE ...]
-[--estimators planesweep network]``
+[--estimators planesweep network groundtruth]``
 
 Both estimators run through the product's own pipeline (``run_pipeline``: infer, dynamic
 filter, tiles, fusion, merge) at the issue's test setting: D=128 in inverse depth, 4 source
@@ -10,6 +10,9 @@ views, images 384x288 or larger, scene seeds never used in training (training us
 validation 9000+). Printed side by side, per scene and pooled:
 - before filtering, the share of valid pixels within 1% relative depth error (and 0.5%, 2%);
 - after dynamic filtering and fusion, the F-score at tau = 1 ground sample distance.
+The ``groundtruth`` row feeds the scene's ground-truth depth (probability 1) through the same
+filter and fusion: the F-score that perfect depth maps reach on these views, the ceiling for
+both estimators (the rest of the ground-truth cloud is seen by too few views to pass the check).
 """
 
 from __future__ import annotations
@@ -23,19 +26,35 @@ from pathlib import Path
 import numpy as np
 
 from fusion.metrics import cloud_metrics, depth_metrics
+from configs.loader import to_dict
 from pipeline.config import load_run_config
 from pipeline.image_io import read_depth_gt
 from pipeline.io.ply import read_ply
 from pipeline.readers import read_scene
 from pipeline.runner import run_pipeline
+from pipeline.runner.driver import checkpoint_fingerprint, fingerprints, scene_size
 from pipeline.store import RunStore
 from pipeline.synth import synthesize_scene
 
 
-def evaluate(scene_dir: Path, run_dir: Path, overrides: list[str]) -> dict:
+def seed_ground_truth_depth(scene_dir: Path, run_dir: Path, config) -> None:
+    """Create the run's store with the infer stage done: ground-truth depth, probability 1."""
+    scene = read_scene(scene_dir)
+    height, width = scene_size(scene)
+    store = RunStore.create_or_open(run_dir, len(scene), height, width,
+                                    fingerprints(scene, config, checkpoint_fingerprint(config)),
+                                    to_dict(config))
+    for i, view in enumerate(scene.views):
+        depth = read_depth_gt(view)
+        store.write_view("infer", i, depth=depth, prob=(depth > 0).astype(np.float32))
+
+
+def evaluate(scene_dir: Path, run_dir: Path, overrides: list[str], ground_truth: bool = False) -> dict:
     config = load_run_config(None, ["model.depth.num_depths=128", "model.depth.spacing=inverse_depth",
                                     "model.num_source_views=4", "cluster.scheduler_address=synchronous",
                                     *overrides])
+    if ground_truth:
+        seed_ground_truth_depth(scene_dir, run_dir, config)
     summary = run_pipeline(scene_dir, run_dir, config)
     scene = read_scene(scene_dir)
     store = RunStore.open(run_dir)
@@ -63,14 +82,15 @@ def main() -> None:
     parser.add_argument("--work", type=Path, default=Path("/tmp/d2hc_accuracy"))
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="a run-config override for both estimators (e.g. model.prob_radius=1)")
-    parser.add_argument("--estimators", nargs="+", choices=("planesweep", "network"),
-                        default=["planesweep", "network"])
+    parser.add_argument("--estimators", nargs="+", choices=("planesweep", "network", "groundtruth"),
+                        default=["planesweep", "network", "groundtruth"])
     args = parser.parse_args()
     logging.basicConfig(level=logging.WARNING)
     size = tuple(int(v) for v in args.size.lower().split("x"))
     network = ["model.estimator=network"] + ([f"model.checkpoint={args.checkpoint}"] if args.checkpoint else [])
     estimators = {"planesweep": ["model.estimator=planesweep", *args.set],
-                  "network": network + args.set}
+                  "network": network + args.set,
+                  "groundtruth": ["model.estimator=planesweep", *args.set]}
     estimators = {name: estimators[name] for name in args.estimators}
     rows = []
     for seed in args.seeds:
@@ -80,15 +100,15 @@ def main() -> None:
         for name, overrides in estimators.items():
             run_dir = args.work / f"run_{seed}_{name}"
             shutil.rmtree(run_dir, ignore_errors=True)
-            rows.append((seed, name, evaluate(scene_dir, run_dir, overrides)))
+            rows.append((seed, name, evaluate(scene_dir, run_dir, overrides, name == "groundtruth")))
             print(seed, name, json.dumps(rows[-1][2]), flush=True)
-    print(f"\n{'seed':>6} {'estimator':>11} {'<0.5%':>7} {'<1%':>7} {'<2%':>7} {'F@1GSD':>7} {'P':>6} {'R':>6}")
+    print(f"\n{'seed':>6} {'estimator':>12} {'<0.5%':>7} {'<1%':>7} {'<2%':>7} {'F@1GSD':>7} {'P':>6} {'R':>6}")
     for seed, name, m in rows:
-        print(f"{seed:>6} {name:>11} {m['within_0.5pct']:>7.3f} {m['within_1pct']:>7.3f} "
+        print(f"{seed:>6} {name:>12} {m['within_0.5pct']:>7.3f} {m['within_1pct']:>7.3f} "
               f"{m['within_2pct']:>7.3f} {m['f_1gsd']:>7.3f} {m['precision_1gsd']:>6.3f} {m['recall_1gsd']:>6.3f}")
     for name in estimators:
         sel = [m for _, n, m in rows if n == name]
-        print(f"{'mean':>6} {name:>11} {np.mean([m['within_0.5pct'] for m in sel]):>7.3f} "
+        print(f"{'mean':>6} {name:>12} {np.mean([m['within_0.5pct'] for m in sel]):>7.3f} "
               f"{np.mean([m['within_1pct'] for m in sel]):>7.3f} {np.mean([m['within_2pct'] for m in sel]):>7.3f} "
               f"{np.mean([m['f_1gsd'] for m in sel]):>7.3f}")
     net = [m for _, n, m in rows if n == "network"]
