@@ -43,7 +43,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pycolmap
 import torch
 
 from fusion.backproject import concat_view_points, view_points
@@ -53,6 +52,7 @@ from fusion.normals import normals_from_depth
 from pipeline.colmap_workspace import INPUT_TYPE, write_dense_workspace
 from pipeline.image_io import read_depth_gt, read_image
 from pipeline.io.ply import PlyCloud, read_ply, write_ply
+from pipeline.pycolmap_import import pycolmap
 from pipeline.readers import read_scene
 from pipeline.synth import synthesize_scene
 

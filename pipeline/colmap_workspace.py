@@ -34,8 +34,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import pycolmap
 
+from pipeline.pycolmap_import import pycolmap
 from pipeline.scene import View
 
 STEREO = "stereo"

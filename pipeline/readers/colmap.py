@@ -20,8 +20,8 @@ from collections import Counter
 from pathlib import Path, PurePosixPath
 
 import numpy as np
-import pycolmap
 
+from pipeline.pycolmap_import import pycolmap
 from pipeline.scene import Scene, View
 from pipeline.view_selection import depth_ranges_from_points, select_views
 
