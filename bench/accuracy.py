@@ -37,9 +37,8 @@ from pipeline.store import RunStore
 from pipeline.synth import synthesize_scene
 
 
-def seed_ground_truth_depth(scene_dir: Path, run_dir: Path, config) -> None:
+def seed_ground_truth_depth(scene, run_dir: Path, config) -> None:
     """Create the run's store with the infer stage done: ground-truth depth, probability 1."""
-    scene = read_scene(scene_dir)
     height, width = scene_size(scene)
     store = RunStore.create_or_open(run_dir, len(scene), height, width,
                                     fingerprints(scene, config, checkpoint_fingerprint(config)),
@@ -53,10 +52,10 @@ def evaluate(scene_dir: Path, run_dir: Path, overrides: list[str], ground_truth:
     config = load_run_config(None, ["model.depth.num_depths=128", "model.depth.spacing=inverse_depth",
                                     "model.num_source_views=4", "cluster.scheduler_address=synchronous",
                                     *overrides])
-    if ground_truth:
-        seed_ground_truth_depth(scene_dir, run_dir, config)
-    summary = run_pipeline(scene_dir, run_dir, config)
     scene = read_scene(scene_dir)
+    if ground_truth:
+        seed_ground_truth_depth(scene, run_dir, config)
+    summary = run_pipeline(scene_dir, run_dir, config)
     store = RunStore.open(run_dir)
     preds, gts = [], []
     for i, view in enumerate(scene.views):
@@ -90,6 +89,7 @@ def main() -> None:
     network = ["model.estimator=network"] + ([f"model.checkpoint={args.checkpoint}"] if args.checkpoint else [])
     estimators = {"planesweep": ["model.estimator=planesweep", *args.set],
                   "network": network + args.set,
+                  # infer is seeded with ground truth, never run: any estimator's fingerprint does
                   "groundtruth": ["model.estimator=planesweep", *args.set]}
     estimators = {name: estimators[name] for name in args.estimators}
     rows = []

@@ -103,15 +103,15 @@ class ParabolaRefiner:
 
     def update(self, score: torch.Tensor, best_index: torch.Tensor, step: int) -> None:
         """After ``StreamingArgmax.update`` of step ``step`` with this ``score`` (B, H, W)."""
-        missing = torch.full_like(score, float("nan"))
         if self.prev is None:
-            self.left, self.centre, self.right = missing, score, missing.clone()
-        else:
+            self.left, self.centre = torch.full_like(score, float("nan")), score
+            self.right = torch.full_like(score, float("nan"))
+        else:   # the step after the winner is its right neighbour; a new winner has none yet
             new_best = best_index == step
-            self.right = torch.where(best_index == step - 1, score, self.right)
+            self.right = torch.where(best_index == step - 1, score, self.right).masked_fill_(
+                new_best, float("nan"))
             self.left = torch.where(new_best, self.prev, self.left)
             self.centre = torch.where(new_best, score, self.centre)
-            self.right = torch.where(new_best, missing, self.right)
         self.prev = score
 
     def refine(self, best_index: torch.Tensor, depth_hypotheses: torch.Tensor) -> torch.Tensor:
