@@ -8,6 +8,10 @@ Measured in one run, printed as a table and as ratios:
 - a logits-volume baseline (the training forward under no_grad: all D logits held, then
   softmax, arg-max and max) and a cost-volume baseline (all D cost maps built first, MVSNet
   style, then regularised) at D=256; streaming peak as a share of each (target <= 0.25).
+- the floor under any implementation of the same network, as a share of the logits-volume
+  baseline: the peak of feature extraction alone (``net.prepare``, which every implementation
+  runs first), and the tensors every depth step needs at once (features of all views, the
+  recurrent state of the five cells, the running arg-max).
 Peak memory counts live tensors (``bench/memtrack.py``: exact on CPU, allocator stats on CUDA).
 """
 
@@ -23,6 +27,7 @@ from model.config import ModelConfig
 from model.hypotheses import DepthSampling
 from model.inference import estimate_depth
 from model.network import DHRMVSNet
+from model.streaming import StreamingArgmax
 
 SIZES = ((160, 128), (320, 256))
 DEPTHS = (32, 64, 128, 256)
@@ -60,6 +65,19 @@ def cost_volume_baseline(net, images, K, T, hyp):
             logits.append(logit)
         prob = torch.softmax(torch.stack(logits, dim=1), dim=1)
         return prob.max(dim=1)
+
+
+def held_by_every_step(net, images, K, T, hyp) -> int:
+    """Bytes of the features, the recurrent state and the running arg-max after one step."""
+    with torch.inference_mode():
+        ctx = net.prepare(images, K, T)
+        logit, states = net.step(ctx, hyp[:, 0])
+        winner = StreamingArgmax()
+        winner.update(logit, hyp[:, 0])
+        tensors = [ctx.ref_features, ctx.src_features, *(t for s in states for t in s),
+                   winner.running_max, winner.sum_exp, winner.best_value, winner.best_index]
+        storages = {t.untyped_storage().data_ptr(): t.untyped_storage().nbytes() for t in tensors}
+        return sum(storages.values())     # reference and source features share one storage
 
 
 def measure(fn, device, repeats=1):
@@ -100,13 +118,20 @@ def main() -> None:
             print(f"{width}x{height:<4} {D:>4} {peak:>10.1f} {seconds:>8.2f}", flush=True)
         full, _ = measure(lambda: logits_volume_baseline(net, images, K, T, hyp), device)
         cost, _ = measure(lambda: cost_volume_baseline(net, images, K, T, hyp), device)
+        features, _ = measure(lambda: torch.inference_mode()(net.prepare)(images, K, T), device)
+        held = held_by_every_step(net, images, K, T, hyp) / 2**20
         ratios.append((f"{width}x{height}", peaks[256] / peaks[32], peaks[256] / full, full,
-                       peaks[256] / cost, cost))
+                       peaks[256] / cost, cost, features / full, held / full))
     print("\nratios (streaming peak memory)")
-    print(f"{'size':>9} {'D256/D32':>9} {'vs logits-volume':>17} {'(MB)':>8} {'vs cost-volume':>15} {'(MB)':>8}")
-    for size, flat, vs_full, full, vs_cost, cost in ratios:
-        print(f"{size:>9} {flat:>9.3f} {vs_full:>17.3f} {full:>8.1f} {vs_cost:>15.3f} {cost:>8.1f}")
+    print(f"{'size':>9} {'D256/D32':>9} {'vs logits-volume':>17} {'(MB)':>8} {'vs cost-volume':>15} "
+          f"{'(MB)':>8} {'floor: features':>16} {'held by every step':>19}")
+    for size, flat, vs_full, full, vs_cost, cost, features, held in ratios:
+        print(f"{size:>9} {flat:>9.3f} {vs_full:>17.3f} {full:>8.1f} {vs_cost:>15.3f} {cost:>8.1f} "
+              f"{features:>16.3f} {held:>19.3f}")
     print("targets: D256/D32 <= 1.1; streaming <= 0.25 of the full-volume implementation")
+    print("floor (shares of the logits-volume peak): the peak of feature extraction alone, and the "
+          "tensors every depth step holds at once; no implementation of this network goes below "
+          "either")
 
 
 if __name__ == "__main__":

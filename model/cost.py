@@ -3,6 +3,8 @@
 Both map reference features (B, C, H, W) and the warped source features, given one view at a
 time as an iterable of (B, C, H, W) maps, to a cost (B, C, H, W) where lower means better
 agreement. Consuming views one by one keeps memory independent of the number of views.
+Without autograd, ``GatedCost`` overwrites each warped map it is given (it is meant to be fed
+fresh maps from a generator, as ``DHRMVSNet.step`` does), so no copy of it is made.
 """
 
 from __future__ import annotations
@@ -65,10 +67,14 @@ class GatedCost(nn.Module):
     def forward(self, ref: torch.Tensor, warped: Iterable[torch.Tensor]) -> torch.Tensor:
         total, count = None, 0
         for view in warped:
-            sq = (view - ref).square_()
-            term = sq.mul_(self.gate(sq).add_(1.0)) if not torch.is_grad_enabled() else \
-                sq * (self.gate(sq) + 1.0)
+            if torch.is_grad_enabled():
+                sq = (view - ref).square()
+                term = sq * (self.gate(sq) + 1.0)
+            else:   # in place: the warped view is a fresh map that nothing else holds
+                sq = view.sub_(ref).square_()
+                term = sq.mul_(self.gate(sq).add_(1.0))
             total = term if total is None else total.add_(term)
+            del view, sq, term    # the loop variable would keep this view alive into the next
             count += 1
         if total is None:
             raise ValueError("GatedCost needs at least one source view")

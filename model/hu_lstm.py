@@ -11,6 +11,9 @@ Recurrent state is sized from the input at the first step, so H and W need only 
 
 from __future__ import annotations
 
+import itertools
+from collections.abc import Sequence
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -20,13 +23,22 @@ from model.layers import UpConvGnRelu
 
 LSTMState = tuple[torch.Tensor, torch.Tensor]
 
+# Inference computes ConvLSTM gates for about 1 / BANDS of the rows at a time, in bands of at
+# least MIN_BAND_PIXELS pixels.
+BANDS = 8
+MIN_BAND_PIXELS = 1 << 14
+
 
 class ConvLSTMCell(nn.Module):
     """ConvLSTM cell; one 3x3 conv over [x, h] gives the gates in the order i, f, o, g.
 
-    ``forward(x (B, Cin, H, W), state ((B, Ch, H, W), (B, Ch, H, W)) or None) -> (h, c)``;
-    c = f * c_prev + i * g, h = o * tanh(c). Without autograd (inference) the state tensors are
-    updated in place and returned, so stepping allocates no new state.
+    ``forward(x, state ((B, Ch, H, W), (B, Ch, H, W)) or None) -> (h, c)`` with x a
+    (B, Cin, H, W) map or a sequence of maps whose channels add up to Cin (the U-Net's skip
+    concatenation, done here); c = f * c_prev + i * g, h = o * tanh(c). Without autograd
+    (inference) the state tensors are updated in place and returned, so stepping allocates no
+    new state, and the gates are computed a band of rows at a time (``band_rows``): the [x, h]
+    input and the 4 * Ch gate maps then exist for one band only, not the whole image (at full
+    resolution they are the largest tensors of a depth step).
     """
 
     def __init__(self, in_channels: int, hidden_channels: int):
@@ -34,25 +46,64 @@ class ConvLSTMCell(nn.Module):
         self.hidden_channels = hidden_channels
         self.conv = nn.Conv2d(in_channels + hidden_channels, 4 * hidden_channels, 3, padding=1)
 
-    def forward(self, x: torch.Tensor, state: LSTMState | None) -> LSTMState:
+    def forward(self, x: torch.Tensor | Sequence[torch.Tensor], state: LSTMState | None
+                ) -> LSTMState:
+        pieces = [x] if isinstance(x, torch.Tensor) else list(x)
         if state is None:
-            shape = (x.shape[0], self.hidden_channels, x.shape[2], x.shape[3])
-            state = (x.new_zeros(shape), x.new_zeros(shape))
+            B, _, height, width = pieces[0].shape
+            shape = (B, self.hidden_channels, height, width)
+            state = (pieces[0].new_zeros(shape), pieces[0].new_zeros(shape))
         h_prev, c_prev = state
-        gates = self.conv(torch.cat([x, h_prev], dim=1))
+        if not torch.is_grad_enabled():
+            return self._step_in_bands(pieces, h_prev, c_prev)
+        gates = self.conv(torch.cat([*pieces, h_prev], dim=1))
         n = self.hidden_channels
-        if torch.is_grad_enabled():
-            i, f, o = torch.sigmoid(gates[:, :3 * n]).split(n, dim=1)
-            g = torch.tanh(gates[:, 3 * n:])
-            c = torch.addcmul(f * c_prev, i, g)
-            return o * torch.tanh(c), c
-        # Inference: the same arithmetic in place (gates, then the state itself).
-        gates[:, :3 * n].sigmoid_()
-        gates[:, 3 * n:].tanh_()
-        i, f, o, g = gates.split(n, dim=1)
-        c = c_prev.mul_(f).addcmul_(i, g)
-        h = torch.tanh(c, out=h_prev).mul_(o)
+        i, f, o = torch.sigmoid(gates[:, :3 * n]).split(n, dim=1)
+        g = torch.tanh(gates[:, 3 * n:])
+        c = torch.addcmul(f * c_prev, i, g)
+        return o * torch.tanh(c), c
+
+    def _step_in_bands(self, pieces: list[torch.Tensor], h: torch.Tensor, c: torch.Tensor
+                       ) -> LSTMState:
+        """Inference: the arithmetic of ``forward`` in place, band by band, top to bottom.
+
+        Band [r0, r1) reads rows r0 - 1 .. r1 of [x, h] (zeros beyond the image, as the conv's
+        padding); row r0 - 1 of h has by then been updated, so its value from before this step is
+        kept aside when the band above is written.
+        """
+        B, _, height, width = h.shape
+        n = self.hidden_channels
+        cx = self.conv.in_channels - n
+        starts = list(itertools.accumulate((p.shape[1] for p in pieces), initial=0))
+        rows = band_rows(height, width)
+        above = None                                   # h of row r0 - 1 before this step
+        for r0 in range(0, height, rows):
+            r1 = min(r0 + rows, height)
+            lo, hi = max(r0 - 1, 0), min(r1 + 1, height)
+            window = h.new_zeros((B, cx + n, r1 - r0 + 2, width))
+            rows_in = slice(lo - r0 + 1, hi - r0 + 1)
+            for start, piece in zip(starts, pieces):
+                window[:, start:start + piece.shape[1], rows_in] = piece[:, :, lo:hi]
+            window[:, cx:, rows_in] = h[:, :, lo:hi]
+            if above is not None:
+                window[:, cx:, 0] = above
+            gates = F.conv2d(window, self.conv.weight, self.conv.bias, padding=(0, 1))
+            del window
+            above = h[:, :, r1 - 1].clone()
+            gates[:, :3 * n].sigmoid_()
+            gates[:, 3 * n:].tanh_()
+            i, f, o, g = gates.split(n, dim=1)
+            c_band = c[:, :, r0:r1].mul_(f).addcmul_(i, g)
+            h[:, :, r0:r1].copy_(c_band).tanh_().mul_(o)
+            del gates, i, f, o, g, c_band    # before the next band allocates its own
         return h, c
+
+
+def band_rows(height: int, width: int) -> int:
+    """Rows per band of ``ConvLSTMCell``'s inference step: an eighth of the image, but at least
+    ``MIN_BAND_PIXELS`` pixels (smaller bands would cost more in per-call overhead than they
+    save)."""
+    return min(height, max(-(-height // BANDS), -(-MIN_BAND_PIXELS // width)))
 
 
 class CostSkip(nn.Module):
@@ -95,8 +146,8 @@ class HULSTM(nn.Module):
         s0 = self.cells[0](cost, states[0])
         s1 = self.cells[1](F.max_pool2d(s0[0], 2), states[1])
         s2 = self.cells[2](F.max_pool2d(s1[0], 2), states[2])
-        s3 = self.cells[3](torch.cat([self.up_quarter(s2[0]), s1[0]], dim=1), states[3])
-        s4 = self.cells[4](torch.cat([self.up_half(s3[0]), s0[0]], dim=1), states[4])
+        s3 = self.cells[3]((self.up_quarter(s2[0]), s1[0]), states[3])
+        s4 = self.cells[4]((self.up_half(s3[0]), s0[0]), states[4])
         logit = self.to_logit(s4[0])[:, 0]
         if self.cost_skip is not None:
             logit = logit + self.cost_skip(cost)

@@ -3,6 +3,7 @@
 import pytest
 import torch
 
+import model.hu_lstm as hu_lstm
 from model.config import ModelConfig
 from model.hypotheses import DepthSampling
 from model.inference import estimate_depth
@@ -96,7 +97,10 @@ def test_streaming_per_pixel_values():
     assert value.tolist() == [[[30.0, 20.0]]]
 
 
-def test_estimate_depth_equals_argmax_of_training_logits():
+@pytest.mark.parametrize("min_band_pixels", [hu_lstm.MIN_BAND_PIXELS, 1])
+def test_estimate_depth_equals_argmax_of_training_logits(monkeypatch, min_band_pixels):
+    """Also with HU-LSTM's inference step in bands of 2 rows (the training path has none)."""
+    monkeypatch.setattr(hu_lstm, "MIN_BAND_PIXELS", min_band_pixels)
     torch.manual_seed(0)
     net = DHRMVSNet(ModelConfig()).eval()
     B, V, H, W = 2, 3, 16, 20
@@ -106,8 +110,7 @@ def test_estimate_depth_equals_argmax_of_training_logits():
     T[:, 1, 0, 3], T[:, 2, 1, 3] = 0.2, -0.15
     sampling = DepthSampling(num_depths=12, spacing="inverse_depth")
     hyp = sampling.hypotheses(torch.tensor([2.0, 3.0]), torch.tensor([8.0, 6.0]))
-    with torch.no_grad():
-        logits = net(images, K, T, hyp)
+    logits = net(images, K, T, hyp).detach()    # with autograd: the training arithmetic
     est = estimate_depth(net, images, K, T, hyp)
     full = torch.softmax(logits, dim=1)
     expected_depth = torch.gather(hyp[:, :, None, None].expand_as(logits), 1, full.argmax(1, keepdim=True))[:, 0]
