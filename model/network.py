@@ -61,8 +61,8 @@ def normalize_images(images: torch.Tensor) -> torch.Tensor:
 class SweepContext:
     """Per-batch state that does not change along depth: features and the warper."""
 
-    ref_features: torch.Tensor      # (B, C, H, W)
-    src_features: torch.Tensor      # (B, N, C, H, W)
+    ref_features: torch.Tensor                  # (B, C, H, W)
+    src_features: tuple[torch.Tensor, ...]      # N source views, each (B, C, H, W)
     warper: HomographyWarper
 
 
@@ -83,16 +83,17 @@ class DHRMVSNet(nn.Module):
         check_inputs(images, K, cam_from_world)
         B, V, _, H, W = images.shape
         normalized = normalize_images(images)
-        # One view at a time: the peak of DRENet's activations is that of a single view.
-        feats = torch.stack([self.features(normalized[:, v]) for v in range(V)], dim=1)
+        # One view at a time: the peak of DRENet's activations is that of a single view; kept
+        # per view, not stacked, so that the features are never held twice.
+        feats = [self.features(normalized[:, v]) for v in range(V)]
         warper = HomographyWarper(K, cam_from_world, H, W, dtype=torch.float32)
-        return SweepContext(feats[:, 0], feats[:, 1:], warper)
+        return SweepContext(feats[0], tuple(feats[1:]), warper)
 
     def step(self, context: SweepContext, depth: torch.Tensor,
              states: list[LSTMState] | None = None) -> tuple[torch.Tensor, list[LSTMState]]:
         """Logit (B, H, W) for the plane ``depth`` (B,) and the updated recurrent state."""
         src, warper = context.src_features, context.warper
-        warped = (warper.warp_view(src, j, depth) for j in range(warper.num_sources))
+        warped = (warper.warp_view(src[j], j, depth) for j in range(warper.num_sources))
         cost = self.cost(context.ref_features, warped).neg_()
         return self.regularizer.step(cost, states)
 

@@ -42,8 +42,8 @@ class HomographyWarper:
     """Warps source features (B, N, C, H, W) to reference depths; the pixel grid is precomputed.
 
     ``warper(src, depth)`` with depth (B,) (one fronto-parallel plane per batch item) or
-    (B, H, W) (per-pixel depth) returns (B, N, C, H, W); ``warper.warp_view(src, j, depth)`` returns
-    source view j alone, (B, C, H, W).
+    (B, H, W) (per-pixel depth) returns (B, N, C, H, W); ``warper.warp_view(features, j, depth)``
+    warps source view j's (B, C, H, W) features alone.
     """
 
     def __init__(self, K: torch.Tensor, cam_from_world: torch.Tensor, height: int, width: int,
@@ -92,8 +92,8 @@ class HomographyWarper:
                             mode="bilinear", padding_mode="zeros", align_corners=True)
         return out.view(B, N, C, self.height, self.width)
 
-    def warp_view(self, src: torch.Tensor, view: int, depth: torch.Tensor) -> torch.Tensor:
-        """Source view ``view`` of ``src`` (B, N, C, H, W) warped to ``depth``: (B, C, H, W)."""
-        grid = self.sample_grid(depth, view)[:, 0].to(src.dtype)
-        return F.grid_sample(src[:, view], grid, mode="bilinear", padding_mode="zeros",
+    def warp_view(self, features: torch.Tensor, view: int, depth: torch.Tensor) -> torch.Tensor:
+        """Source view ``view``'s ``features`` (B, C, H, W) warped to ``depth``: (B, C, H, W)."""
+        grid = self.sample_grid(depth, view)[:, 0].to(features.dtype)
+        return F.grid_sample(features, grid, mode="bilinear", padding_mode="zeros",
                              align_corners=True)
