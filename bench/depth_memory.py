@@ -8,10 +8,11 @@ Measured in one run, printed as a table and as ratios:
 - a logits-volume baseline (the training forward under no_grad: all D logits held, then
   softmax, arg-max and max) and a cost-volume baseline (all D cost maps built first, MVSNet
   style, then regularised) at D=256; streaming peak as a share of each (target <= 0.25).
-- the floor under any implementation of the same network, as a share of the logits-volume
-  baseline: the peak of feature extraction alone (``net.prepare``, which every implementation
-  runs first), and the tensors every depth step needs at once (features of all views, the
-  recurrent state of the five cells, the running arg-max).
+- floors, as shares of the logits-volume baseline: the tensors every depth step needs at once
+  (features of all views, the recurrent state of the five cells, the running arg-max), which no
+  fp32 implementation of this network goes below; and the peak of feature extraction alone
+  (``net.prepare``), which no implementation that runs DRENet on whole images goes below (its
+  GroupNorms take statistics over the whole image).
 Peak memory counts live tensors (``bench/memtrack.py``: exact on CPU, allocator stats on CUDA).
 """
 
@@ -129,9 +130,9 @@ def main() -> None:
         print(f"{size:>9} {flat:>9.3f} {vs_full:>17.3f} {full:>8.1f} {vs_cost:>15.3f} {cost:>8.1f} "
               f"{features:>16.3f} {held:>19.3f}")
     print("targets: D256/D32 <= 1.1; streaming <= 0.25 of the full-volume implementation")
-    print("floor (shares of the logits-volume peak): the peak of feature extraction alone, and the "
-          "tensors every depth step holds at once; no implementation of this network goes below "
-          "either")
+    print("floors (shares of the logits-volume peak): 'held by every step' = features, recurrent "
+          "state and running arg-max, under any fp32 implementation of this network; 'features' = "
+          "the peak of DRENet on whole images, under any implementation that runs it so")
 
 
 if __name__ == "__main__":
