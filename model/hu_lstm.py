@@ -73,8 +73,8 @@ class ConvLSTMCell(nn.Module):
         """
         B, _, height, width = h.shape
         n = self.hidden_channels
-        cx = self.conv.in_channels - n
         starts = list(itertools.accumulate((p.shape[1] for p in pieces), initial=0))
+        cx = starts[-1]      # a wrong total fails in the conv, as on the training path
         rows = band_rows(height, width)
         above = None                                   # h of row r0 - 1 before this step
         for r0 in range(0, height, rows):

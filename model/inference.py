@@ -9,6 +9,9 @@ import torch
 from model.network import DHRMVSNet
 from model.streaming import ParabolaRefiner, StreamingArgmax
 
+REFINEMENTS = ("none", "local_mean", "parabola")
+"""How ``estimate_depth`` reports depth below the hypothesis spacing (see its docstring)."""
+
 
 @dataclass(frozen=True)
 class DepthEstimate:
@@ -31,8 +34,8 @@ def estimate_depth(net: DHRMVSNet, images: torch.Tensor, K: torch.Tensor,
     ``parabola`` the vertex of the parabola through the logits at the winner and its two
     neighbours (``model.streaming``).
     """
-    if refinement not in ("none", "local_mean", "parabola"):
-        raise ValueError(f"refinement must be none, local_mean or parabola, got {refinement!r}")
+    if refinement not in REFINEMENTS:
+        raise ValueError(f"refinement must be one of {REFINEMENTS}, got {refinement!r}")
     context = net.prepare(images, K, cam_from_world)
     states, winner = None, StreamingArgmax(prob_radius, refinement == "local_mean")
     refiner = ParabolaRefiner() if refinement == "parabola" else None

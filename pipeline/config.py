@@ -24,6 +24,7 @@ from typing import Literal
 
 from fusion.consistency import FilterConfig
 from model.hypotheses import DepthSampling
+from model.inference import REFINEMENTS
 from model.planesweep import PlaneSweepConfig
 from tiling import TilingConfig
 from tiling.ground import UpMethod
@@ -70,8 +71,8 @@ class ModelSection:
             raise ValueError(f"model.num_source_views must be >= 1, got {self.num_source_views}")
         if self.prob_radius < 0:
             raise ValueError(f"model.prob_radius must be >= 0, got {self.prob_radius}")
-        if self.refinement not in ("none", "local_mean", "parabola"):
-            raise ValueError("model.refinement must be none, local_mean or parabola, got "
+        if self.refinement not in REFINEMENTS:
+            raise ValueError(f"model.refinement must be one of {REFINEMENTS}, got "
                              f"{self.refinement!r}")
         if self.refinement == "local_mean" and self.prob_radius < 1:
             raise ValueError("model.refinement = local_mean needs model.prob_radius >= 1 (the "
