@@ -57,8 +57,7 @@ def cost_volume_baseline(net, images, K, T, hyp):
     with torch.inference_mode():
         ctx = net.prepare(images, K, T)
         src, warper = ctx.src_features, ctx.warper
-        volume = torch.stack([net.cost(ctx.ref_features, (warper.warp_view(src[j], j, hyp[:, i])
-                                                          for j in range(warper.num_sources))).neg_()
+        volume = torch.stack([net.cost(ctx.ref_features, warper.warp_in_chunks(src, hyp[:, i])).neg_()
                               for i in range(hyp.shape[1])], dim=1)
         states, logits = None, []
         for i in range(hyp.shape[1]):
@@ -75,7 +74,7 @@ def held_by_every_step(net, images, K, T, hyp) -> int:
         logit, states = net.step(ctx, hyp[:, 0])
         winner = StreamingArgmax()
         winner.update(logit, hyp[:, 0])
-        tensors = [ctx.ref_features, *ctx.src_features, *(t for s in states for t in s),
+        tensors = [ctx.ref_features, ctx.src_features, *(t for s in states for t in s),
                    winner.running_max, winner.sum_exp, winner.best_value, winner.best_index]
         storages = {t.untyped_storage().data_ptr(): t.untyped_storage().nbytes() for t in tensors}
         return sum(storages.values())

@@ -30,6 +30,13 @@ model:
   refinement: parabola
   # auto (CUDA when present), cpu or cuda.
   device: auto
+  # Network: the convolutions' precision: auto (bf16 on CPUs with AMX / AVX-512-bf16 and on CUDA
+  # GPUs with native bf16, fp16 on CUDA 7.x, fp32 elsewhere and when the step runs eagerly),
+  # fp32, bf16 or fp16 (CUDA only). Cost, gate, LSTM state, logits and refinement stay fp32.
+  precision: auto
+  # Network: compile the depth step with torch.compile (inductor; needs a C++ compiler on CPUs),
+  # once per process and image size; false (or a failed compile, logged) runs it eagerly.
+  compile: true
   # torch intra-op threads per process; 0 = the cores of the worker (all cores outside Dask).
   torch_threads: 0
   # Plane-sweep estimator (model/planesweep.py; used when estimator = planesweep).

@@ -39,7 +39,7 @@ class DRENet(nn.Module):
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         x = self.conv0_2(self.conv0_1(self.conv0_0(images)))
         w0, w1, w2 = self.head.weight.split(self.conv0_3[0].out_channels, dim=1)
-        out = F.conv2d(self.conv0_3(x), w0, self.head.bias, padding=1)
-        out = out.add_(F.conv2d(self.conv1_2(self.conv1_1(x)), w1, padding=1))
-        out = out.add_(F.conv2d(self.conv2_2(self.conv2_1(x)), w2, padding=1))
-        return self.head_activation(out)
+        out = F.conv2d(self.conv0_3(x), w0, self.head.bias, padding=1).float()
+        out = out.add_(F.conv2d(self.conv1_2(self.conv1_1(x)), w1, padding=1).float())
+        out = out.add_(F.conv2d(self.conv2_2(self.conv2_1(x)), w2, padding=1).float())
+        return self.head_activation(out).float()

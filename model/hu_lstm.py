@@ -7,6 +7,11 @@ five cells between steps:
     -> up x2 -> [., h0] -> cell4 (H) -> 3x3 conv -> logit
 
 Recurrent state is sized from the input at the first step, so H and W need only be multiples of 4.
+
+Precision: under autocast the convolutions run in the reduced dtype; the gate non-linearities,
+the cell state c and h are float32, and so is the logit (its 3x3 conv runs in float32: the
+streaming arg-max and the sub-step refinement compare logits of neighbouring depths).
+Layout: the state takes the memory format of the cell's input (channels-last stays so).
 """
 
 from __future__ import annotations
@@ -19,7 +24,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from model.config import RegularizerConfig
-from model.layers import UpConvGnRelu
+from model.layers import UpConvGnRelu, compute_dtype, sigmoid, tanh
 
 LSTMState = tuple[torch.Tensor, torch.Tensor]
 
@@ -50,18 +55,17 @@ class ConvLSTMCell(nn.Module):
                 ) -> LSTMState:
         pieces = [x] if isinstance(x, torch.Tensor) else list(x)
         if state is None:
-            B, _, height, width = pieces[0].shape
-            shape = (B, self.hidden_channels, height, width)
-            state = (pieces[0].new_zeros(shape), pieces[0].new_zeros(shape))
+            state = zero_state(pieces[0], self.hidden_channels, *pieces[0].shape[-2:])
         h_prev, c_prev = state
-        if not torch.is_grad_enabled():
+        if not (torch.is_grad_enabled() or torch.compiler.is_compiling()):
             return self._step_in_bands(pieces, h_prev, c_prev)
-        gates = self.conv(torch.cat([*pieces, h_prev], dim=1))
+        dtype = compute_dtype(pieces[0])
+        gates = self.conv(torch.cat([p.to(dtype) for p in (*pieces, h_prev)], dim=1)).float()
         n = self.hidden_channels
-        i, f, o = torch.sigmoid(gates[:, :3 * n]).split(n, dim=1)
-        g = torch.tanh(gates[:, 3 * n:])
+        i, f, o = sigmoid(gates[:, :3 * n]).split(n, dim=1)
+        g = tanh(gates[:, 3 * n:])
         c = torch.addcmul(f * c_prev, i, g)
-        return o * torch.tanh(c), c
+        return o * tanh(c), c
 
     def _step_in_bands(self, pieces: list[torch.Tensor], h: torch.Tensor, c: torch.Tensor
                        ) -> LSTMState:
@@ -80,14 +84,14 @@ class ConvLSTMCell(nn.Module):
         for r0 in range(0, height, rows):
             r1 = min(r0 + rows, height)
             lo, hi = max(r0 - 1, 0), min(r1 + 1, height)
-            window = h.new_zeros((B, cx + n, r1 - r0 + 2, width))
+            window = pieces[0].new_zeros((B, cx + n, r1 - r0 + 2, width))
             rows_in = slice(lo - r0 + 1, hi - r0 + 1)
             for start, piece in zip(starts, pieces):
                 window[:, start:start + piece.shape[1], rows_in] = piece[:, :, lo:hi]
             window[:, cx:, rows_in] = h[:, :, lo:hi]
             if above is not None:
                 window[:, cx:, 0] = above
-            gates = F.conv2d(window, self.conv.weight, self.conv.bias, padding=(0, 1))
+            gates = F.conv2d(window, self.conv.weight, self.conv.bias, padding=(0, 1)).float()
             del window
             above = h[:, :, r1 - 1].clone()
             gates[:, :3 * n].sigmoid_()
@@ -97,6 +101,22 @@ class ConvLSTMCell(nn.Module):
             h[:, :, r0:r1].copy_(c_band).tanh_().mul_(o)
             del gates, i, f, o, g, c_band    # before the next band allocates its own
         return h, c
+
+
+def is_channels_last(x: torch.Tensor) -> bool:
+    """True for a 4-D tensor stored channels-last (and not also plain contiguous)."""
+    return x.ndim == 4 and not x.is_contiguous() and x.is_contiguous(memory_format=torch.channels_last)
+
+
+def zero_state(like: torch.Tensor, channels: int, height: int, width: int) -> LSTMState:
+    """Zero (h, c), each (B, channels, height, width) float32, on ``like``'s device and in its
+    layout (channels-last or contiguous); B from ``like`` (B, ., ., .)."""
+    layout = torch.channels_last if is_channels_last(like) else torch.contiguous_format
+
+    def zeros():
+        return torch.zeros((like.shape[0], channels, height, width), dtype=torch.float32,
+                           device=like.device).contiguous(memory_format=layout)
+    return zeros(), zeros()
 
 
 def band_rows(height: int, width: int) -> int:
@@ -148,7 +168,15 @@ class HULSTM(nn.Module):
         s2 = self.cells[2](F.max_pool2d(s1[0], 2), states[2])
         s3 = self.cells[3]((self.up_quarter(s2[0]), s1[0]), states[3])
         s4 = self.cells[4]((self.up_half(s3[0]), s0[0]), states[4])
-        logit = self.to_logit(s4[0])[:, 0]
+        with torch.autocast(cost.device.type, enabled=False):
+            logit = self.to_logit(s4[0].float())[:, 0]
         if self.cost_skip is not None:
-            logit = logit + self.cost_skip(cost)
+            logit = logit + self.cost_skip(cost.float())
         return logit, [s0, s1, s2, s3, s4]
+
+    def initial_states(self, cost: torch.Tensor) -> list[LSTMState]:
+        """The zero state of all five cells for a cost map (B, C, H, W) (what ``step`` starts
+        from when given None; passing it instead lets a compiled step see one signature)."""
+        H, W = cost.shape[-2:]
+        sizes = ((H, W), (H // 2, W // 2), (H // 4, W // 4), (H // 2, W // 2), (H, W))
+        return [zero_state(cost, cell.hidden_channels, h, w) for cell, (h, w) in zip(self.cells, sizes)]

@@ -1,16 +1,37 @@
-"""Streaming depth inference: the per-depth step of DH-RMVSNet without holding the volume."""
+"""Streaming depth inference: the per-depth step of DH-RMVSNet without holding the volume.
+
+``SweepEngine`` runs the sweep for one network on one device, as fast as that device allows:
+- convolutions in reduced precision under autocast (``model.precision``), the accuracy-critical
+  parts in float32 (the modules' ``Precision:`` notes);
+- weights, features and recurrent state channels-last, with no layout change inside a step;
+- the depth step compiled by ``torch.compile`` (inductor): it fuses the four-tap gathers of all
+  source views, the cost, the GroupNorms and the LSTM gate arithmetic into a few loops between
+  the convolutions. Compiling happens once per image size and process (inductor's on-disk cache
+  makes later processes quick). Where compiling is unavailable or fails, the engine says so in
+  the log and runs the same step eagerly.
+``estimate_depth`` is the plain path: float32, eager, the network's layout as it is (the
+reference the fast path is measured and tested against).
+"""
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 
 import torch
 
 from model.network import DHRMVSNet
+from model.precision import resolve_precision
 from model.streaming import ParabolaRefiner, StreamingArgmax
 
+log = logging.getLogger(__name__)
+
 REFINEMENTS = ("none", "local_mean", "parabola")
-"""How ``estimate_depth`` reports depth below the hypothesis spacing (see its docstring)."""
+"""How the sweep reports depth below the hypothesis spacing (see ``estimate_depth``)."""
+
+
+class _Recompute(Exception):
+    """Raised by ``SweepEngine.step`` after a compile failure changed the engine's settings."""
 
 
 @dataclass(frozen=True)
@@ -21,30 +42,95 @@ class DepthEstimate:
     prob: torch.Tensor
 
 
-@torch.inference_mode()
+class SweepEngine:
+    """Streaming depth inference of ``net`` at a ``precision`` (``model.precision.PRECISIONS``),
+    with the depth step compiled when ``compile``.
+
+    The compiled step runs channels-last (the engine converts ``net``'s weights in place; their
+    values stay the same). ``auto`` precision means reduced precision only for the compiled
+    step: run eagerly, bf16 is slower than float32 on a CPU (its GroupNorms and gate arithmetic
+    are not fused). If compiling fails, the engine logs why and goes on eagerly (float32 and
+    contiguous for ``auto``).
+    """
+
+    def __init__(self, net: DHRMVSNet, precision: str = "fp32", compile: bool = False):
+        self.net, self.precision = net, precision
+        self._compiled = torch.compile(self._autocast_step, dynamic=False) if compile else None
+        self._configure()
+
+    @property
+    def compiled(self) -> bool:
+        return self._compiled is not None
+
+    def _configure(self) -> None:
+        device = next(self.net.parameters()).device
+        eager_auto = self.precision == "auto" and not self.compiled
+        self.dtype = resolve_precision("fp32" if eager_auto else self.precision, device)
+        self.net.to(memory_format=torch.channels_last if self.compiled else torch.contiguous_format)
+
+    def _autocast(self, device: torch.device):
+        return torch.autocast(device.type, dtype=self.dtype, enabled=self.dtype != torch.float32)
+
+    def _autocast_step(self, context, depth, states):
+        with self._autocast(depth.device):
+            return self.net.step(context, depth, states)
+
+    def step(self, context, depth: torch.Tensor, states):
+        """One depth step (``DHRMVSNet.step``), compiled unless compiling failed before."""
+        if self._compiled is not None:
+            try:
+                return self._compiled(context, depth, states)
+            except Exception as exc:   # no C++ compiler, unsupported platform, inductor bug
+                first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+                log.warning("torch.compile of the depth step failed (%s: %s); running it eagerly",
+                            type(exc).__name__, first_line)
+                self._compiled = None
+                self._configure()
+                raise _Recompute from exc
+        return self._autocast_step(context, depth, states)
+
+    @torch.inference_mode()
+    def estimate(self, images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor,
+                 depth_hypotheses: torch.Tensor, prob_radius: int = 0, refinement: str = "none"
+                 ) -> DepthEstimate:
+        """Step through ``depth_hypotheses`` (B, D) keeping only LSTM state and a running arg-max.
+
+        Peak memory is independent of D. Inputs as ``DHRMVSNet.forward``. ``prob_radius`` r: the
+        probability is the softmax mass of the winner and the r hypotheses on each side of it
+        (0: the winner's own, the paper's). ``refinement``: ``none`` reports the winner's depth;
+        ``local_mean`` the probability-weighted mean depth of those 2r + 1 hypotheses;
+        ``parabola`` the vertex of the parabola through the logits at the winner and its two
+        neighbours (``model.streaming``). Depth and probability are float32.
+        """
+        if refinement not in REFINEMENTS:
+            raise ValueError(f"refinement must be one of {REFINEMENTS}, got {refinement!r}")
+        try:
+            return self._estimate(images, K, cam_from_world, depth_hypotheses, prob_radius,
+                                  refinement)
+        except _Recompute:   # compiling failed: the engine is now eager, start the view again
+            return self._estimate(images, K, cam_from_world, depth_hypotheses, prob_radius,
+                                  refinement)
+
+    def _estimate(self, images, K, cam_from_world, depth_hypotheses, prob_radius, refinement):
+        with self._autocast(images.device):
+            context = self.net.prepare(images, K, cam_from_world)
+        states = self.net.initial_states(context)
+        winner = StreamingArgmax(prob_radius, refinement == "local_mean")
+        refiner = ParabolaRefiner() if refinement == "parabola" else None
+        for i in range(depth_hypotheses.shape[1]):
+            logit, states = self.step(context, depth_hypotheses[:, i], states)
+            winner.update(logit, depth_hypotheses[:, i])
+            if refiner is not None:
+                refiner.update(logit.float(), winner.best_index, i)
+        depth, prob = winner.result()
+        if refiner is not None:
+            depth = refiner.refine(winner.best_index, depth_hypotheses).to(depth.dtype)
+        return DepthEstimate(depth=depth, prob=prob)
+
+
 def estimate_depth(net: DHRMVSNet, images: torch.Tensor, K: torch.Tensor,
                    cam_from_world: torch.Tensor, depth_hypotheses: torch.Tensor,
                    prob_radius: int = 0, refinement: str = "none") -> DepthEstimate:
-    """Step through ``depth_hypotheses`` (B, D) keeping only LSTM state and a running arg-max.
-
-    Peak memory is independent of D. Inputs as ``DHRMVSNet.forward``. ``prob_radius`` r: the
-    probability is the softmax mass of the winner and the r hypotheses on each side of it
-    (0: the winner's own, the paper's). ``refinement``: ``none`` reports the winner's depth;
-    ``local_mean`` the probability-weighted mean depth of those 2r + 1 hypotheses;
-    ``parabola`` the vertex of the parabola through the logits at the winner and its two
-    neighbours (``model.streaming``).
-    """
-    if refinement not in REFINEMENTS:
-        raise ValueError(f"refinement must be one of {REFINEMENTS}, got {refinement!r}")
-    context = net.prepare(images, K, cam_from_world)
-    states, winner = None, StreamingArgmax(prob_radius, refinement == "local_mean")
-    refiner = ParabolaRefiner() if refinement == "parabola" else None
-    for i in range(depth_hypotheses.shape[1]):
-        logit, states = net.step(context, depth_hypotheses[:, i], states)
-        winner.update(logit, depth_hypotheses[:, i])
-        if refiner is not None:
-            refiner.update(logit.float(), winner.best_index, i)
-    depth, prob = winner.result()
-    if refiner is not None:
-        depth = refiner.refine(winner.best_index, depth_hypotheses).to(depth.dtype)
-    return DepthEstimate(depth=depth, prob=prob)
+    """``SweepEngine.estimate`` in float32, eagerly (the reference path)."""
+    return SweepEngine(net).estimate(images, K, cam_from_world, depth_hypotheses, prob_radius,
+                                     refinement)

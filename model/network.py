@@ -19,7 +19,7 @@ from torch import nn
 from model.config import ModelConfig
 from model.cost import GatedCost, VarianceCost, ViewGate
 from model.drenet import DRENet
-from model.hu_lstm import HULSTM, LSTMState
+from model.hu_lstm import HULSTM, LSTMState, is_channels_last
 from model.warping import HomographyWarper
 
 SIZE_MULTIPLE = 4
@@ -57,12 +57,21 @@ def normalize_images(images: torch.Tensor) -> torch.Tensor:
     return (images - mean) / (std + 1e-5)
 
 
+def _stacked_like(features: torch.Tensor, views: int) -> torch.Tensor:
+    """Uninitialised (B, views, C, H, W) for per-view maps like ``features`` (B, C, H, W); stored
+    (B, views, H, W, C) when ``features`` is channels-last, so each view stays channels-last."""
+    B, C, H, W = features.shape
+    if is_channels_last(features):
+        return features.new_empty((B, views, H, W, C)).permute(0, 1, 4, 2, 3)
+    return features.new_empty((B, views, C, H, W))
+
+
 @dataclass
 class SweepContext:
     """Per-batch state that does not change along depth: features and the warper."""
 
-    ref_features: torch.Tensor                  # (B, C, H, W)
-    src_features: tuple[torch.Tensor, ...]      # N source views, each (B, C, H, W)
+    ref_features: torch.Tensor                  # (B, C, H, W) float32
+    src_features: torch.Tensor                  # (B, N, C, H, W) float32, N source views
     warper: HomographyWarper
 
 
@@ -83,19 +92,25 @@ class DHRMVSNet(nn.Module):
         check_inputs(images, K, cam_from_world)
         B, V, _, H, W = images.shape
         normalized = normalize_images(images)
-        # One view at a time: the peak of DRENet's activations is that of a single view; kept
-        # per view, not stacked, so that the features are never held twice.
-        feats = [self.features(normalized[:, v]) for v in range(V)]
+        # One view at a time, each written into the stacked source tensor as it comes: the peak
+        # of DRENet's activations is that of a single view, and no features are held twice.
+        ref = self.features(normalized[:, 0])
+        src = _stacked_like(ref, V - 1)
+        for v in range(1, V):
+            src[:, v - 1] = self.features(normalized[:, v])
         warper = HomographyWarper(K, cam_from_world, H, W, dtype=torch.float32)
-        return SweepContext(feats[0], tuple(feats[1:]), warper)
+        return SweepContext(ref, src, warper)
 
     def step(self, context: SweepContext, depth: torch.Tensor,
              states: list[LSTMState] | None = None) -> tuple[torch.Tensor, list[LSTMState]]:
-        """Logit (B, H, W) for the plane ``depth`` (B,) and the updated recurrent state."""
-        src, warper = context.src_features, context.warper
-        warped = (warper.warp_view(src[j], j, depth) for j in range(warper.num_sources))
+        """Logit (B, H, W) float32 for the plane ``depth`` (B,) and the updated recurrent state."""
+        warped = context.warper.warp_in_chunks(context.src_features, depth)
         cost = self.cost(context.ref_features, warped).neg_()
         return self.regularizer.step(cost, states)
+
+    def initial_states(self, context: SweepContext) -> list[LSTMState]:
+        """The recurrent state before the first depth step (zeros; ``step`` with None is the same)."""
+        return self.regularizer.initial_states(context.ref_features)
 
     def forward(self, images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor,
                 depth_hypotheses: torch.Tensor) -> torch.Tensor:

@@ -4,9 +4,11 @@ Sections map onto stages; ``STAGE_SECTIONS`` says which sections each stage's fi
 the run store (``pipeline.store.STAGES``) covers, so changing a value refuses to resume a run
 whose results it would change:
 
-    config/infer   scene, model (less model.checkpoint, model.device, model.torch_threads: the
-                   checkpoint's bytes have their own fingerprint; device and threads do not
-                   change what is computed; less model.planesweep unless it is the estimator)
+    config/infer   scene, model (less model.checkpoint, model.device, model.torch_threads,
+                   model.precision, model.compile: the checkpoint's bytes have their own
+                   fingerprint; device, threads, precision and compilation change depth only
+                   within the fast path's tested bounds; less model.planesweep unless it is
+                   the estimator)
     config/filter  filter, ground (view bounds are recorded in the ground frame)
     config/tile    tile
     config/fuse    fuse
@@ -25,6 +27,7 @@ from typing import Literal
 from fusion.consistency import FilterConfig
 from model.hypotheses import DepthSampling
 from model.inference import REFINEMENTS
+from model.precision import Precision
 from model.planesweep import PlaneSweepConfig
 from tiling import TilingConfig
 from tiling.ground import UpMethod
@@ -61,6 +64,13 @@ class ModelSection:
     vertex of the parabola through the logits at the winner and its two neighbours)."""
     device: Literal["auto", "cpu", "cuda"] = "auto"
     """auto = CUDA when present, else CPU."""
+    precision: Precision = "auto"
+    """Network: the convolutions' precision. auto = bf16 on CPUs with AMX / AVX-512-bf16 and on
+    CUDA GPUs with native bf16 (fp16 on CUDA 7.x), fp32 elsewhere and whenever the step runs
+    eagerly; fp16 needs CUDA. Cost, gate, LSTM state, logits and refinement stay fp32."""
+    compile: bool = True
+    """Network: compile the depth step with torch.compile (inductor; needs a C++ compiler on
+    CPUs). Once per process and image size; eager when false or when compiling fails."""
     torch_threads: int = 0
     """torch intra-op threads per process; 0 = all cores (inside Dask: cores per worker)."""
     planesweep: PlaneSweepConfig = field(default_factory=PlaneSweepConfig)
@@ -226,8 +236,9 @@ STAGE_SECTIONS = {
     "config/fuse": ("fuse",),
     "config/merge": ("merge",),
 }
-# Fields that never change what a stage computes, left out of its fingerprint.
-_UNFINGERPRINTED = {"model": ("checkpoint", "device", "torch_threads")}
+# How a stage runs, not what it computes (precision and compilation move depth only within the
+# fast path's tested bounds): left out of its fingerprint.
+_UNFINGERPRINTED = {"model": ("checkpoint", "device", "torch_threads", "precision", "compile")}
 
 
 def stage_config(config: RunConfig, name: str) -> dict:

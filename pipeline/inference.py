@@ -6,6 +6,7 @@ process). Inputs come from the scene's files; outputs are numpy (H, W) float32 m
 
 from __future__ import annotations
 
+import ctypes
 import logging
 import os
 from dataclasses import dataclass, replace
@@ -20,6 +21,26 @@ from pipeline.image_io import read_image
 from pipeline.scene import Scene
 
 log = logging.getLogger(__name__)
+
+
+def retain_freed_memory() -> None:
+    """Keep freed heap memory in this process instead of handing it back to the OS (glibc).
+
+    By default glibc returns every freed block over 32 MB (and the heap's free top) to the OS;
+    each depth step then gets fresh pages for its large maps and page-faults them in, one fault
+    per 4 KB, before any arithmetic (measured at 384x288: 13,800 faults in each call of the
+    four-view gather, 24 ms instead of 7 ms). With blocks up to 1 GB taken from the heap and no
+    trimming, steps reuse the same warm pages. No effect where the C library is not glibc.
+    """
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return
+    libc.mallopt(_M_MMAP_THRESHOLD, 1 << 30)
+    libc.mallopt(_M_TRIM_THRESHOLD, 2**31 - 1)
+
+
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3      # mallopt parameters (malloc.h)
 
 
 def resolve_device(name: str) -> torch.device:
@@ -98,22 +119,29 @@ class DepthInferencer:
         if self.device.type == "cpu" and torch.get_num_threads() != threads:
             torch.set_num_threads(threads)
         torch.set_flush_denormal(True)   # denormals make CPU kernels many times slower
+        retain_freed_memory()
+        if self.device.type == "cuda":
+            torch.backends.cudnn.benchmark = True    # one image size per run: tune convs once
+        self.engine = None
         if config.estimator == "network":
+            from model.inference import SweepEngine
             path = checkpoint_path(config)
-            self.net, self.metadata = load_model(path, self.device)
-            log.info("loaded %s (%s) on %s", path, self.metadata.get("name", "checkpoint"), self.device)
+            net, self.metadata = load_model(path, self.device)
+            self.engine = SweepEngine(net, config.precision, config.compile)
+            log.info("loaded %s (%s) on %s, convolutions in %s%s", path,
+                     self.metadata.get("name", "checkpoint"), self.device,
+                     str(self.engine.dtype).removeprefix("torch."),
+                     ", depth step compiled" if self.engine.compiled else "")
         else:
-            self.net, self.metadata = None, {"estimator": "planesweep"}
+            self.metadata = {"estimator": "planesweep"}
 
     def infer(self, scene: Scene, index: int) -> tuple[np.ndarray, np.ndarray]:
         """Depth (H, W) and probability (H, W) of view ``index``, float32 numpy."""
         batch = view_batch(scene, index, self.config.num_source_views, self.device)
         hyp = self.config.depth.hypotheses(batch.depth_min, batch.depth_max).float()
-        if self.net is not None:
-            from model.inference import estimate_depth
-            est = estimate_depth(self.net, batch.images, batch.K, batch.cam_from_world, hyp,
-                                 self.config.prob_radius,
-                                 self.config.refinement)
+        if self.engine is not None:
+            est = self.engine.estimate(batch.images, batch.K, batch.cam_from_world, hyp,
+                                       self.config.prob_radius, self.config.refinement)
         else:
             from model.planesweep import plane_sweep_depth
             est = plane_sweep_depth(batch.images, batch.K, batch.cam_from_world, hyp,
