@@ -23,6 +23,7 @@ import torch
 from model.network import DHRMVSNet
 from model.precision import resolve_precision
 from model.streaming import ParabolaRefiner, StreamingArgmax
+from model.warping import MIN_GATHER_BORDER
 
 log = logging.getLogger(__name__)
 
@@ -55,7 +56,12 @@ class SweepEngine:
 
     def __init__(self, net: DHRMVSNet, precision: str = "fp32", compile: bool = False):
         self.net, self.precision = net, precision
-        self._compiled = torch.compile(self._autocast_step, dynamic=False) if compile else None
+        self._compiled = None
+        if compile:
+            # two graphs: inductor fuses the taps' index arithmetic into the gather otherwise
+            # and recomputes it for every block of channels (measured: 11 ms against 24 ms)
+            self._compiled = (torch.compile(_bilinear_taps, dynamic=False),
+                              torch.compile(self._autocast_step, dynamic=False))
         self._configure()
 
     @property
@@ -71,15 +77,22 @@ class SweepEngine:
     def _autocast(self, device: torch.device):
         return torch.autocast(device.type, dtype=self.dtype, enabled=self.dtype != torch.float32)
 
-    def _autocast_step(self, context, depth, states):
+    def _autocast_step(self, context, depth, states, taps=None):
         with self._autocast(depth.device):
-            return self.net.step(context, depth, states)
+            return self.net.step(context, depth, states, taps)
+
+    def prepare(self, images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor):
+        """``DHRMVSNet.prepare`` (features of all views) at the engine's precision and layout."""
+        with self._autocast(images.device):
+            return self.net.prepare(images, K, cam_from_world,
+                                    source_border=MIN_GATHER_BORDER if self.compiled else 0)
 
     def step(self, context, depth: torch.Tensor, states):
         """One depth step (``DHRMVSNet.step``), compiled unless compiling failed before."""
         if self._compiled is not None:
+            taps_fn, step_fn = self._compiled
             try:
-                return self._compiled(context, depth, states)
+                return step_fn(context, depth, states, taps_fn(context.warper, depth))
             except Exception as exc:   # no C++ compiler, unsupported platform, inductor bug
                 first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
                 log.warning("torch.compile of the depth step failed (%s: %s); running it eagerly",
@@ -112,8 +125,7 @@ class SweepEngine:
                                   refinement)
 
     def _estimate(self, images, K, cam_from_world, depth_hypotheses, prob_radius, refinement):
-        with self._autocast(images.device):
-            context = self.net.prepare(images, K, cam_from_world)
+        context = self.prepare(images, K, cam_from_world)
         states = self.net.initial_states(context)
         winner = StreamingArgmax(prob_radius, refinement == "local_mean")
         refiner = ParabolaRefiner() if refinement == "parabola" else None
@@ -126,6 +138,10 @@ class SweepEngine:
         if refiner is not None:
             depth = refiner.refine(winner.best_index, depth_hypotheses).to(depth.dtype)
         return DepthEstimate(depth=depth, prob=prob)
+
+
+def _bilinear_taps(warper, depth):
+    return warper.bilinear_taps(depth)
 
 
 def estimate_depth(net: DHRMVSNet, images: torch.Tensor, K: torch.Tensor,

@@ -20,7 +20,7 @@ from model.config import ModelConfig
 from model.cost import GatedCost, VarianceCost, ViewGate
 from model.drenet import DRENet
 from model.hu_lstm import HULSTM, LSTMState, is_channels_last
-from model.warping import HomographyWarper
+from model.warping import BilinearTaps, HomographyWarper
 
 SIZE_MULTIPLE = 4
 
@@ -57,13 +57,15 @@ def normalize_images(images: torch.Tensor) -> torch.Tensor:
     return (images - mean) / (std + 1e-5)
 
 
-def _stacked_like(features: torch.Tensor, views: int) -> torch.Tensor:
-    """Uninitialised (B, views, C, H, W) for per-view maps like ``features`` (B, C, H, W); stored
-    (B, views, H, W, C) when ``features`` is channels-last, so each view stays channels-last."""
+def _stacked_like(features: torch.Tensor, views: int, border: int) -> torch.Tensor:
+    """Zeros (B, views, C, H + 2 border, W + 2 border) for per-view maps like ``features``
+    (B, C, H, W); stored (B, views, H', W', C) when ``features`` is channels-last, so each view
+    stays channels-last."""
     B, C, H, W = features.shape
+    H, W = H + 2 * border, W + 2 * border
     if is_channels_last(features):
-        return features.new_empty((B, views, H, W, C)).permute(0, 1, 4, 2, 3)
-    return features.new_empty((B, views, C, H, W))
+        return features.new_zeros((B, views, H, W, C)).permute(0, 1, 4, 2, 3)
+    return features.new_zeros((B, views, C, H, W))
 
 
 @dataclass
@@ -71,7 +73,8 @@ class SweepContext:
     """Per-batch state that does not change along depth: features and the warper."""
 
     ref_features: torch.Tensor                  # (B, C, H, W) float32
-    src_features: torch.Tensor                  # (B, N, C, H, W) float32, N source views
+    src_features: torch.Tensor                  # (B, N, C, H + 2b, W + 2b) float32, N source
+                                                # views, b = warper.border zero pixels around
     warper: HomographyWarper
 
 
@@ -86,25 +89,31 @@ class DHRMVSNet(nn.Module):
         self.cost = GatedCost(ViewGate(channels)) if config.view_gate else VarianceCost()
         self.regularizer = HULSTM(channels, config.regularizer)
 
-    def prepare(self, images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor
-                ) -> SweepContext:
-        """Extract features of all views once and precompute the warps."""
+    def prepare(self, images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor,
+                source_border: int = 0) -> SweepContext:
+        """Extract features of all views once and precompute the warps. The source features get
+        a zero border of ``source_border`` pixels (the compiled gather needs 2,
+        ``model.warping.MIN_GATHER_BORDER``)."""
         check_inputs(images, K, cam_from_world)
         B, V, _, H, W = images.shape
         normalized = normalize_images(images)
         # One view at a time, each written into the stacked source tensor as it comes: the peak
         # of DRENet's activations is that of a single view, and no features are held twice.
         ref = self.features(normalized[:, 0])
-        src = _stacked_like(ref, V - 1)
+        src = _stacked_like(ref, V - 1, source_border)
+        inside = src[..., source_border:source_border + H, source_border:source_border + W]
         for v in range(1, V):
-            src[:, v - 1] = self.features(normalized[:, v])
-        warper = HomographyWarper(K, cam_from_world, H, W, dtype=torch.float32)
+            inside[:, v - 1] = self.features(normalized[:, v])
+        warper = HomographyWarper(K, cam_from_world, H, W, dtype=torch.float32, border=source_border)
         return SweepContext(ref, src, warper)
 
     def step(self, context: SweepContext, depth: torch.Tensor,
-             states: list[LSTMState] | None = None) -> tuple[torch.Tensor, list[LSTMState]]:
-        """Logit (B, H, W) float32 for the plane ``depth`` (B,) and the updated recurrent state."""
-        warped = context.warper.warp_in_chunks(context.src_features, depth)
+             states: list[LSTMState] | None = None, taps: BilinearTaps | None = None
+             ) -> tuple[torch.Tensor, list[LSTMState]]:
+        """Logit (B, H, W) float32 for the plane ``depth`` (B,) and the updated recurrent state.
+        ``taps``: ``context.warper.bilinear_taps(depth)``, when computed beforehand (compiled,
+        the warp is faster with them computed in a graph of their own)."""
+        warped = context.warper.warp_in_chunks(context.src_features, depth, taps)
         cost = self.cost(context.ref_features, warped).neg_()
         return self.regularizer.step(cost, states)
 

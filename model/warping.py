@@ -10,12 +10,16 @@ Convention:
     and only then cast to the feature dtype.
 
 Two implementations of the same bilinear sampling: ``F.grid_sample`` when run eagerly, and,
-inside ``torch.compile``, an explicit four-tap gather (``gather_bilinear``) that inductor fuses
-with what follows; on features stored channels-last it reads each tap's C channels as one
-contiguous row (3.6x faster than eager ``grid_sample`` at 384x288, 4 views, ``bench/speed.py``).
+inside ``torch.compile``, an explicit four-tap gather (``bilinear_taps``, then ``gather_taps``)
+that inductor fuses with what follows; on source maps stored channels-last with a zero border
+it reads each tap's C channels as one contiguous row and tests no bounds. (At 384x288, 4 views:
+32 ms a depth step eagerly with ``grid_sample``, 11 ms compiled with the taps computed in a
+graph of their own.)
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -52,7 +56,7 @@ class HomographyWarper:
     """
 
     def __init__(self, K: torch.Tensor, cam_from_world: torch.Tensor, height: int, width: int,
-                 dtype: torch.dtype = torch.float32):
+                 dtype: torch.dtype = torch.float32, border: int = 0):
         M, t = relative_homography(K, cam_from_world)
         ys, xs = torch.meshgrid(torch.arange(height, dtype=torch.float64, device=K.device),
                                 torch.arange(width, dtype=torch.float64, device=K.device),
@@ -61,6 +65,7 @@ class HomographyWarper:
         self.rays = (M @ pix).to(dtype)                                    # (B, N, 3, HW)
         self.offset = t.to(dtype)[..., None]                               # (B, N, 3, 1)
         self.height, self.width = height, width
+        self.border = border
 
     @property
     def num_sources(self) -> int:
@@ -101,58 +106,105 @@ class HomographyWarper:
         outside = torch.full_like(x, -2.0)
         return torch.where(behind, outside, x), torch.where(behind, outside, y)
 
-    def __call__(self, src: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
-        """All source views warped: src (B, N, C, Hs, Ws) -> (B, N, C, H, W), in src's layout
-        (a channels-last src, i.e. memory (B, N, Hs, Ws, C), gives a channels-last result)."""
-        B, N, C, Hs, Ws = src.shape
-        if torch.compiler.is_compiling():
-            x, y = self.source_pixels(depth)
-            return gather_bilinear(src, x, y).view(B, N, self.height, self.width, C
-                                                   ).permute(0, 1, 4, 2, 3)
+    def bilinear_taps(self, depth: torch.Tensor) -> BilinearTaps:
+        """The four bilinear taps of every reference pixel at ``depth`` in every source view,
+        for sources with a zero border of ``border`` >= 2 pixels (``gather_taps``)."""
+        x, y = self.source_pixels(depth)
+        return bilinear_taps(x, y, self.height, self.width, self.border)
+
+    def __call__(self, src: torch.Tensor, depth: torch.Tensor,
+                 taps: BilinearTaps | None = None) -> torch.Tensor:
+        """All source views warped: src (B, N, C, Hs + 2b, Ws + 2b) with b = ``border`` zero
+        pixels around each map -> (B, N, C, H, W), in src's layout (a channels-last src, i.e.
+        memory (B, N, Hs, Ws, C), gives a channels-last result). Inside ``torch.compile`` with
+        b >= 2, by ``gather_taps`` (with ``taps``, ``bilinear_taps(depth)`` computed before)."""
+        B, N, C = src.shape[:3]
+        if torch.compiler.is_compiling() and self.border >= MIN_GATHER_BORDER:
+            taps = taps if taps is not None else self.bilinear_taps(depth)
+            return gather_taps(src, taps).view(B, N, self.height, self.width, C).permute(0, 1, 4, 2, 3)
+        src = self._interior(src)
         grid = self.sample_grid(depth).to(src.dtype)
-        out = F.grid_sample(src.reshape(B * N, C, Hs, Ws), grid.reshape(B * N, self.height, self.width, 2),
+        out = F.grid_sample(src.reshape(B * N, C, *src.shape[-2:]),
+                            grid.reshape(B * N, self.height, self.width, 2),
                             mode="bilinear", padding_mode="zeros", align_corners=True)
         return out.view(B, N, C, self.height, self.width)
 
-    def warp_in_chunks(self, src: torch.Tensor, depth: torch.Tensor):
+    def _interior(self, maps: torch.Tensor) -> torch.Tensor:
+        b = self.border
+        return maps[..., b:maps.shape[-2] - b, b:maps.shape[-1] - b] if b else maps
+
+    def warp_in_chunks(self, src: torch.Tensor, depth: torch.Tensor,
+                       taps: BilinearTaps | None = None):
         """Yield the warped source views (B, n, C, H, W): one view at a time when run eagerly
         (memory of one warped view), all N at once inside ``torch.compile`` (one fused gather)."""
         if torch.compiler.is_compiling():
-            yield self(src, depth)
+            yield self(src, depth, taps)
             return
         for j in range(self.num_sources):
             yield self.warp_view(src[:, j], j, depth)[:, None]
 
     def warp_view(self, features: torch.Tensor, view: int, depth: torch.Tensor) -> torch.Tensor:
-        """Source view ``view``'s ``features`` (B, C, H, W) warped to ``depth``: (B, C, H, W)."""
+        """Source view ``view``'s ``features`` (B, C, H, W) (plus ``border``) warped to ``depth``:
+        (B, C, H, W)."""
         grid = self.sample_grid(depth, view)[:, 0].to(features.dtype)
-        return F.grid_sample(features, grid, mode="bilinear", padding_mode="zeros",
+        return F.grid_sample(self._interior(features), grid, mode="bilinear", padding_mode="zeros",
                              align_corners=True)
 
 
-def gather_bilinear(src: torch.Tensor, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-    """Bilinear samples of src (B, N, C, Hs, Ws) at pixel coordinates x, y (B, N, P): (B, N, P, C).
+MIN_GATHER_BORDER = 2
+"""Zero border (pixels) source maps need for ``gather_taps``: every tap then lies inside the
+bordered map, so no tap is tested against the image bounds."""
 
-    Integer coordinates are pixel centres; taps outside the image count as zero (as
-    ``grid_sample`` with ``padding_mode="zeros"``, ``align_corners=True``). Differentiable in
-    src and in x, y. Meant for ``torch.compile``: eagerly it is slower than ``grid_sample``.
+
+class BilinearTaps(NamedTuple):
+    """Where to read the four bilinear taps of P points in N maps of a bordered source table.
+
+    ``index`` (B, N, P) int32: row of the top-left tap in the table of all pixels of all maps
+    (``gather_taps``); the other taps are the next pixel, the one below and below-right.
+    ``weight`` (B, N, P, 4) float: their weights, in that order.
     """
-    B, N, C, Hs, Ws = src.shape
-    # clamping changes no result: beyond one pixel outside, every tap is outside anyway
-    x = x.clamp(-2.0, Ws + 1.0)
-    y = y.clamp(-2.0, Hs + 1.0)
+
+    index: torch.Tensor
+    weight: torch.Tensor
+
+
+def bilinear_taps(x: torch.Tensor, y: torch.Tensor, height: int, width: int, border: int
+                  ) -> BilinearTaps:
+    """Taps of pixel coordinates x, y (B, N, P) in height x width maps with a zero border of
+    ``border`` >= 2 pixels (integer coordinates are pixel centres).
+
+    Coordinates are clamped to [-1, size] first, which changes no sample: beyond that every tap
+    is outside the image anyway, and at exactly -1 the tap at 0 weighs 0. The taps then lie in
+    the border, where the zeros give ``grid_sample``'s ``padding_mode="zeros"``.
+    """
+    if border < MIN_GATHER_BORDER:
+        raise ValueError(f"bilinear_taps needs a zero border of >= {MIN_GATHER_BORDER} pixels, "
+                         f"got {border}")
+    B, N = x.shape[:2]
+    x = torch.nan_to_num(x, nan=-1.0).clamp(-1.0, width)
+    y = torch.nan_to_num(y, nan=-1.0).clamp(-1.0, height)
     x0, y0 = x.floor(), y.floor()
     fx, fy = x - x0, y - y0
-    xi, yi = x0.long(), y0.long()
-    rows = src.permute(0, 1, 3, 4, 2)                                      # (B, N, Hs, Ws, C)
-    b = torch.arange(B, device=src.device).view(B, 1, 1)
-    n = torch.arange(N, device=src.device).view(1, N, 1)
+    row_length = width + 2 * border
+    first = torch.arange(B * N, device=x.device, dtype=torch.int32).view(B, N, 1) \
+        * ((height + 2 * border) * row_length)
+    index = first + (y0.int() + border) * row_length + (x0.int() + border)
+    gx, gy = 1.0 - fx, 1.0 - fy
+    return BilinearTaps(index, torch.stack([gx * gy, fx * gy, gx * fy, fx * fy], dim=-1))
+
+
+def gather_taps(src: torch.Tensor, taps: BilinearTaps) -> torch.Tensor:
+    """Bilinear samples (B, N, P, C) of bordered source maps src (B, N, C, H + 2b, W + 2b) at
+    ``taps`` (``bilinear_taps``). Differentiable in src and in the tap weights.
+
+    Meant for ``torch.compile``, on channels-last maps: each tap is one contiguous row of C
+    values (eagerly ``grid_sample`` is faster).
+    """
+    B, N, C, Hb, Wb = src.shape
+    table = src.permute(0, 1, 3, 4, 2).reshape(B * N * Hb * Wb, C)          # one row per pixel
+    weight = taps.weight.to(src.dtype)
     out = None
-    for dy, wy in ((0, 1.0 - fy), (1, fy)):
-        for dx, wx in ((0, 1.0 - fx), (1, fx)):
-            xt, yt = xi + dx, yi + dy
-            inside = (xt >= 0) & (xt < Ws) & (yt >= 0) & (yt < Hs)
-            weight = torch.where(inside, wx * wy, torch.zeros_like(wx)).to(src.dtype)
-            tap = rows[b, n, yt.clamp(0, Hs - 1), xt.clamp(0, Ws - 1)] * weight[..., None]
-            out = tap if out is None else out + tap
+    for k, offset in enumerate((0, 1, Wb, Wb + 1)):
+        tap = table[taps.index + offset] * weight[..., k:k + 1]
+        out = tap if out is None else out + tap
     return out
