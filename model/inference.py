@@ -45,11 +45,14 @@ class DepthEstimate:
 
 class SweepEngine:
     """Streaming depth inference of ``net`` at a ``precision`` (``model.precision.PRECISIONS``),
-    with the depth step compiled when ``compile``.
+    compiled when ``compile``.
 
-    The compiled step runs channels-last (the engine converts ``net``'s weights in place; their
-    values stay the same). ``auto`` precision means reduced precision only for the compiled
-    step: run eagerly, bf16 is slower than float32 on a CPU (its GroupNorms and gate arithmetic
+    Compiled, four graphs run: DRENet (once per view), the bilinear taps of a depth (a graph of
+    their own: fused into the gather, inductor recomputes their index arithmetic for every block
+    of channels, 24 ms against 11 ms at 384x288), the depth step, and the running arg-max and
+    refinement. The compiled path is channels-last (the engine converts ``net``'s weights in
+    place; their values stay the same). ``auto`` precision means reduced precision only when
+    compiled: run eagerly, bf16 is slower than float32 on a CPU (GroupNorms and gate arithmetic
     are not fused). If compiling fails, the engine logs why and goes on eagerly (float32 and
     contiguous for ``auto``).
     """
@@ -58,10 +61,12 @@ class SweepEngine:
         self.net, self.precision = net, precision
         self._compiled = None
         if compile:
-            # two graphs: inductor fuses the taps' index arithmetic into the gather otherwise
-            # and recomputes it for every block of channels (measured: 11 ms against 24 ms)
-            self._compiled = (torch.compile(_bilinear_taps, dynamic=False),
-                              torch.compile(self._autocast_step, dynamic=False))
+            static = dict(dynamic=False)
+            self._compiled = {"features": torch.compile(self._autocast_features, **static),
+                              "taps": torch.compile(_bilinear_taps, **static),
+                              "step": torch.compile(self._autocast_step, **static),
+                              # its step counters are ints: dynamic after the first change
+                              "track": torch.compile(_track)}
         self._configure()
 
     @property
@@ -77,30 +82,48 @@ class SweepEngine:
     def _autocast(self, device: torch.device):
         return torch.autocast(device.type, dtype=self.dtype, enabled=self.dtype != torch.float32)
 
+    def _autocast_features(self, images):
+        with self._autocast(images.device):
+            return self.net.features(images)
+
     def _autocast_step(self, context, depth, states, taps=None):
         with self._autocast(depth.device):
             return self.net.step(context, depth, states, taps)
 
+    def _run(self, part: str, *args):
+        """The compiled ``part``; on a compile failure the engine turns eager and the view is
+        started again (``_Recompute``)."""
+        try:
+            return self._compiled[part](*args)
+        except Exception as exc:   # no C++ compiler, unsupported platform, inductor bug
+            first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+            log.warning("torch.compile of the network failed (%s: %s); running it eagerly",
+                        type(exc).__name__, first_line)
+            self._compiled = None
+            self._configure()
+            raise _Recompute from exc
+
     def prepare(self, images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor):
         """``DHRMVSNet.prepare`` (features of all views) at the engine's precision and layout."""
+        if self.compiled:
+            return self.net.prepare(images, K, cam_from_world, source_border=MIN_GATHER_BORDER,
+                                    extract=lambda x: self._run("features", x))
         with self._autocast(images.device):
-            return self.net.prepare(images, K, cam_from_world,
-                                    source_border=MIN_GATHER_BORDER if self.compiled else 0)
+            return self.net.prepare(images, K, cam_from_world)
 
     def step(self, context, depth: torch.Tensor, states):
         """One depth step (``DHRMVSNet.step``), compiled unless compiling failed before."""
-        if self._compiled is not None:
-            taps_fn, step_fn = self._compiled
-            try:
-                return step_fn(context, depth, states, taps_fn(context.warper, depth))
-            except Exception as exc:   # no C++ compiler, unsupported platform, inductor bug
-                first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-                log.warning("torch.compile of the depth step failed (%s: %s); running it eagerly",
-                            type(exc).__name__, first_line)
-                self._compiled = None
-                self._configure()
-                raise _Recompute from exc
+        if self.compiled:
+            return self._run("step", context, depth, states, self._run("taps", context.warper, depth))
         return self._autocast_step(context, depth, states)
+
+    def track(self, winner: StreamingArgmax, refiner: ParabolaRefiner | None, logit: torch.Tensor,
+              depth: torch.Tensor, step: int) -> None:
+        """Feed one step's logit to the running arg-max (and the refiner)."""
+        if self.compiled:
+            self._run("track", winner, refiner, logit, depth, step)
+        else:
+            _track(winner, refiner, logit, depth, step)
 
     @torch.inference_mode()
     def estimate(self, images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor,
@@ -131,9 +154,7 @@ class SweepEngine:
         refiner = ParabolaRefiner() if refinement == "parabola" else None
         for i in range(depth_hypotheses.shape[1]):
             logit, states = self.step(context, depth_hypotheses[:, i], states)
-            winner.update(logit, depth_hypotheses[:, i])
-            if refiner is not None:
-                refiner.update(logit.float(), winner.best_index, i)
+            self.track(winner, refiner, logit, depth_hypotheses[:, i], i)
         depth, prob = winner.result()
         if refiner is not None:
             depth = refiner.refine(winner.best_index, depth_hypotheses).to(depth.dtype)
@@ -142,6 +163,12 @@ class SweepEngine:
 
 def _bilinear_taps(warper, depth):
     return warper.bilinear_taps(depth)
+
+
+def _track(winner, refiner, logit, depth, step):
+    winner.update(logit, depth)
+    if refiner is not None:
+        refiner.update(logit.float(), winner.best_index, step)
 
 
 def estimate_depth(net: DHRMVSNet, images: torch.Tensor, K: torch.Tensor,

@@ -90,20 +90,22 @@ class DHRMVSNet(nn.Module):
         self.regularizer = HULSTM(channels, config.regularizer)
 
     def prepare(self, images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor,
-                source_border: int = 0) -> SweepContext:
+                source_border: int = 0, extract=None) -> SweepContext:
         """Extract features of all views once and precompute the warps. The source features get
         a zero border of ``source_border`` pixels (the compiled gather needs 2,
-        ``model.warping.MIN_GATHER_BORDER``)."""
+        ``model.warping.MIN_GATHER_BORDER``). ``extract``: the feature extractor to run per view,
+        (B, 3, H, W) -> (B, C, H, W) (default ``self.features``; a compiled one, say)."""
+        extract = extract or self.features
         check_inputs(images, K, cam_from_world)
         B, V, _, H, W = images.shape
         normalized = normalize_images(images)
         # One view at a time, each written into the stacked source tensor as it comes: the peak
         # of DRENet's activations is that of a single view, and no features are held twice.
-        ref = self.features(normalized[:, 0])
+        ref = extract(normalized[:, 0])
         src = _stacked_like(ref, V - 1, source_border)
         inside = src[..., source_border:source_border + H, source_border:source_border + W]
         for v in range(1, V):
-            inside[:, v - 1] = self.features(normalized[:, v])
+            inside[:, v - 1] = extract(normalized[:, v])
         warper = HomographyWarper(K, cam_from_world, H, W, dtype=torch.float32, border=source_border)
         return SweepContext(ref, src, warper)
 
