@@ -1,6 +1,6 @@
 """Peak memory and time per view of streaming depth inference, against full-volume baselines.
 
-Run: ``.venv/bin/python bench/depth_memory.py [--views 3] [--device cpu|cuda]``
+Run: ``.venv/bin/python bench/depth_memory.py [--views 3] [--device cpu|cuda] [--fast | --fast-only]``
 
 Measured in one run, printed as a table and as ratios:
 - streaming (``model.inference.estimate_depth``) at 160x128 and 320x256 for D = 32..256;
@@ -14,12 +14,24 @@ Measured in one run, printed as a table and as ratios:
   (``net.prepare``), which no implementation that runs DRENet on whole images goes below (its
   GroupNorms take statistics over the whole image).
 Peak memory counts live tensors (``bench/memtrack.py``: exact on CPU, allocator stats on CUDA).
+
+``--fast`` adds the fast path (``SweepEngine(net, "auto", compile=True)``, what ``d2hc run``
+runs): its compiled kernels allocate outside torch's dispatcher, so on a CPU its peak is read
+from the kernel instead, per size and D in a fresh process: the resident-set high-water mark
+(``VmHWM``, reset through ``/proc/self/clear_refs`` after a warm-up of 2 depths at the same size
+compiled everything) above the resident set at the reset, with glibc told to return every
+freed block at once. Beside it, the same path holding all D logits (then softmax, arg-max):
+the logits-volume baseline in the same precision.
 """
 
 from __future__ import annotations
 
 import argparse
+import ctypes
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import torch
 
@@ -91,12 +103,79 @@ def measure(fn, device, repeats=1):
     return mem["peak_bytes"] / 2**20, (time.perf_counter() - start) / repeats
 
 
+def _status_mb(field: str) -> float:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith(field + ":"):
+            return int(line.split()[1]) / 1024.0
+    raise RuntimeError(f"/proc/self/status has no {field}")
+
+
+def fast_child(width: int, height: int, depths: int, mode: str, views: int, threads: int) -> None:
+    """In a fresh process: peak resident memory (MB) of one fast-path run above its start."""
+    from model.inference import SweepEngine
+
+    libc = ctypes.CDLL("libc.so.6")
+    libc.mallopt(-3, 64 << 10)       # M_MMAP_THRESHOLD: large blocks mapped, returned on free
+    libc.mallopt(-1, 128 << 10)      # M_TRIM_THRESHOLD
+    if threads:
+        torch.set_num_threads(threads)
+    torch.set_flush_denormal(True)
+    torch.manual_seed(0)
+    engine = SweepEngine(DHRMVSNet(ModelConfig()).eval(), "auto", compile=True)
+    images, K, T = make_inputs(views, width, height, torch.device("cpu"))
+
+    def run(D):
+        hyp = DepthSampling(D, "inverse_depth").hypotheses(torch.tensor([2.0]), torch.tensor([10.0]))
+        if mode == "stream":
+            return engine.estimate(images, K, T, hyp)
+        with torch.inference_mode():
+            prob = torch.softmax(engine.logits(images, K, T, hyp), dim=1)
+            return prob.max(dim=1)
+
+    run(2)
+    Path("/proc/self/clear_refs").write_text("5")
+    start = _status_mb("VmRSS")
+    run(depths)
+    print(f"{_status_mb('VmHWM') - start:.1f}")
+
+
+def fast_peak_mb(width: int, height: int, depths: int, mode: str, views: int, threads: int) -> float:
+    out = subprocess.run([sys.executable, __file__, "--fast-child", f"{width}x{height}", str(depths),
+                          mode, "--views", str(views), "--threads", str(threads)],
+                         check=True, capture_output=True, text=True).stdout
+    return float(out.strip().splitlines()[-1])
+
+
+def fast_table(views: int, threads: int) -> None:
+    print(f"
+fast path (compiled, {views} views): peak resident memory MB above the start of the run")
+    print(f"{'size':>9} {'D':>4} {'stream MB':>10}")
+    for width, height in SIZES:
+        peaks = {}
+        for D in DEPTHS:
+            peaks[D] = fast_peak_mb(width, height, D, "stream", views, threads)
+            print(f"{width}x{height:<4} {D:>4} {peaks[D]:>10.1f}", flush=True)
+        volume = fast_peak_mb(width, height, 256, "logits", views, threads)
+        print(f"{width}x{height}: D256/D32 {peaks[256] / peaks[32]:.3f}; against the logits "
+              f"volume in the same precision ({volume:.1f} MB at D=256): "
+              f"{peaks[256] / volume:.3f}", flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--views", type=int, default=3, help="views per sample (reference included)")
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: leave default)")
+    parser.add_argument("--fast", action="store_true", help="also the fast path (CPU: VmHWM)")
+    parser.add_argument("--fast-only", action="store_true", help="only the fast path")
+    parser.add_argument("--fast-child", nargs=3, metavar=("WxH", "D", "MODE"), help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.fast_child:
+        size, D, mode = args.fast_child
+        width, height = (int(v) for v in size.split("x"))
+        return fast_child(width, height, int(D), mode, args.views, args.threads)
+    if args.fast_only:
+        return fast_table(args.views, args.threads)
     if args.threads:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
@@ -132,6 +211,8 @@ def main() -> None:
     print("floors (shares of the logits-volume peak): 'held by every step' = features, recurrent "
           "state and running arg-max, under any fp32 implementation of this network; 'features' = "
           "the peak of DRENet on whole images, under any implementation that runs it so")
+    if args.fast:
+        fast_table(args.views, args.threads)
 
 
 if __name__ == "__main__":

@@ -20,8 +20,8 @@ channels) at the same size, dtype and layout, timed in the same run: the hardwar
 ``make demo``'s infer stage: the demo's survey run through ``run_pipeline`` on a LocalCluster
 with the reference settings (``model.precision=fp32 model.compile=false``) and the defaults;
 the summed task seconds of the infer stage of each.
-Both paths run in a process with ``pipeline.inference.retain_freed_memory`` (as ``d2hc run``),
-which also speeds up the reference.
+Both paths run in a process with ``pipeline.runtime.tune_malloc`` (as ``d2hc run``), which also
+speeds up the reference.
 """
 
 from __future__ import annotations
@@ -40,7 +40,8 @@ from torch.utils.flop_counter import FlopCounterMode
 from model.hypotheses import DepthSampling
 from model.inference import SweepEngine
 from pipeline.checkpoints import DEFAULT_WEIGHTS, load_model
-from pipeline.inference import retain_freed_memory, view_batch
+from pipeline.inference import view_batch
+from pipeline.runtime import tune_malloc
 from pipeline.readers import read_scene
 from pipeline.synth import synthesize_scene
 
@@ -192,7 +193,7 @@ def main() -> None:
     device = torch.device(args.device)
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)
-    retain_freed_memory()
+    tune_malloc()
     if device.type == "cuda":
         torch.backends.cudnn.benchmark = True
     print(f"device {device}{' (' + torch.cuda.get_device_name(device) + ')' if device.type == 'cuda' else ''}, "

@@ -143,8 +143,9 @@ cluster:
   dashboard_address: ":8787"
   # Inference tasks ask for the Dask resource GPU=1 (workers started with --resources GPU=1).
   use_gpu: false
-  # Views per infer task (raise it when one view takes well under 0.2 s).
-  infer_views_per_task: 1
+  # Views per infer task: a worker reads the task's next view while it infers the current one
+  # (raise it when one view takes well under 0.2 s).
+  infer_views_per_task: 2
   # Views per filter task.
   filter_views_per_task: 4
   # Dask retries of a task that raised (per-view errors are recorded, not raised).

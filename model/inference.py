@@ -44,17 +44,17 @@ class DepthEstimate:
 
 
 class SweepEngine:
-    """Streaming depth inference of ``net`` at a ``precision`` (``model.precision.PRECISIONS``),
-    compiled when ``compile``.
+    """The depth sweep of ``net`` at a ``precision`` (``model.precision.PRECISIONS``), compiled
+    when ``compile``: ``estimate`` streams for inference, ``logits`` is the training forward.
 
-    Compiled, four graphs run: DRENet (once per view), the bilinear taps of a depth (a graph of
+    Compiled, these graphs run: DRENet (once per view), the bilinear taps of a depth (a graph of
     their own: fused into the gather, inductor recomputes their index arithmetic for every block
     of channels, 24 ms against 11 ms at 384x288), the depth step, and the running arg-max and
-    refinement. The compiled path is channels-last (the engine converts ``net``'s weights in
-    place; their values stay the same). ``auto`` precision means reduced precision only when
-    compiled: run eagerly, bf16 is slower than float32 on a CPU (GroupNorms and gate arithmetic
-    are not fused). If compiling fails, the engine logs why and goes on eagerly (float32 and
-    contiguous for ``auto``).
+    refinement (inference). The compiled path is channels-last: the engine converts ``net``'s
+    weights in place (their values stay the same). ``auto`` precision means reduced precision
+    only when compiled: run eagerly, bf16 is slower than float32 on a CPU (GroupNorms and gate
+    arithmetic are not fused). If compiling fails, the engine logs why and goes on eagerly
+    (contiguous, and float32 for ``auto``).
     """
 
     def __init__(self, net: DHRMVSNet, precision: str = "fp32", compile: bool = False):
@@ -77,7 +77,8 @@ class SweepEngine:
         device = next(self.net.parameters()).device
         eager_auto = self.precision == "auto" and not self.compiled
         self.dtype = resolve_precision("fp32" if eager_auto else self.precision, device)
-        self.net.to(memory_format=torch.channels_last if self.compiled else torch.contiguous_format)
+        if self.compiled:
+            self.net.to(memory_format=torch.channels_last)
 
     def _autocast(self, device: torch.device):
         return torch.autocast(device.type, dtype=self.dtype, enabled=self.dtype != torch.float32)
@@ -101,6 +102,7 @@ class SweepEngine:
                         type(exc).__name__, first_line)
             self._compiled = None
             self._configure()
+            self.net.to(memory_format=torch.contiguous_format)
             raise _Recompute from exc
 
     def prepare(self, images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor):
@@ -124,6 +126,23 @@ class SweepEngine:
             self._run("track", winner, refiner, logit, depth, step)
         else:
             _track(winner, refiner, logit, depth, step)
+
+    def logits(self, images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor,
+               depth_hypotheses: torch.Tensor) -> torch.Tensor:
+        """The training forward: logits (B, D, H, W) float32 over the ascending
+        ``depth_hypotheses`` (B, D), with autograd (``DHRMVSNet.forward``, compiled or not)."""
+        if not self.compiled:
+            with self._autocast(images.device):
+                return self.net(images, K, cam_from_world, depth_hypotheses)
+        try:
+            context = self.prepare(images, K, cam_from_world)
+            states, logits = self.net.initial_states(context), []
+            for i in range(depth_hypotheses.shape[1]):
+                logit, states = self.step(context, depth_hypotheses[:, i], states)
+                logits.append(logit)
+            return torch.stack(logits, dim=1)
+        except _Recompute:
+            return self.logits(images, K, cam_from_world, depth_hypotheses)
 
     @torch.inference_mode()
     def estimate(self, images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor,

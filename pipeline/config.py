@@ -190,8 +190,9 @@ class ClusterSection:
     """Where the LocalCluster serves its dashboard (":0" = any free port); None = none."""
     use_gpu: bool = False
     """Inference tasks ask for the Dask resource GPU=1 (workers started with --resources GPU=1)."""
-    infer_views_per_task: int = 1
-    """Views per infer task (raise it when a view takes well under 0.2 s)."""
+    infer_views_per_task: int = 2
+    """Views per infer task: a worker reads a task's next view while it infers the current one
+    (raise it when a view takes well under 0.2 s)."""
     filter_views_per_task: int = 4
     """Views per filter task."""
     task_retries: int = 1

@@ -6,9 +6,11 @@ process). Inputs come from the scene's files; outputs are numpy (H, W) float32 m
 
 from __future__ import annotations
 
-import ctypes
+import functools
 import logging
 import os
+from collections.abc import Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -18,29 +20,10 @@ import torch
 from pipeline.checkpoints import DEFAULT_WEIGHTS, load_model
 from pipeline.config import ModelSection
 from pipeline.image_io import read_image
+from pipeline.runtime import tune_malloc
 from pipeline.scene import Scene
 
 log = logging.getLogger(__name__)
-
-
-def retain_freed_memory() -> None:
-    """Keep freed heap memory in this process instead of handing it back to the OS (glibc).
-
-    By default glibc returns every freed block over 32 MB (and the heap's free top) to the OS;
-    each depth step then gets fresh pages for its large maps and page-faults them in, one fault
-    per 4 KB, before any arithmetic (measured at 384x288: 13,800 faults in each call of the
-    four-view gather, 24 ms instead of 7 ms). With blocks up to 1 GB taken from the heap and no
-    trimming, steps reuse the same warm pages. No effect where the C library is not glibc.
-    """
-    try:
-        libc = ctypes.CDLL("libc.so.6")
-    except OSError:
-        return
-    libc.mallopt(_M_MMAP_THRESHOLD, 1 << 30)
-    libc.mallopt(_M_TRIM_THRESHOLD, 2**31 - 1)
-
-
-_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3      # mallopt parameters (malloc.h)
 
 
 def resolve_device(name: str) -> torch.device:
@@ -87,7 +70,8 @@ class ViewBatch:
     depth_max: torch.Tensor        # (1,)
 
 
-def view_batch(scene: Scene, index: int, num_source_views: int, device: torch.device) -> ViewBatch:
+def view_batch(scene: Scene, index: int, num_source_views: int, device: torch.device
+               ) -> ViewBatch:
     """Read the reference view ``index`` and its best ``num_source_views`` neighbours."""
     ref = scene.views[index]
     sources = scene.neighbor_indices(index, num_source_views)
@@ -119,7 +103,7 @@ class DepthInferencer:
         if self.device.type == "cpu" and torch.get_num_threads() != threads:
             torch.set_num_threads(threads)
         torch.set_flush_denormal(True)   # denormals make CPU kernels many times slower
-        retain_freed_memory()
+        tune_malloc()
         if self.device.type == "cuda":
             torch.backends.cudnn.benchmark = True    # one image size per run: tune convs once
         self.engine = None
@@ -137,7 +121,27 @@ class DepthInferencer:
 
     def infer(self, scene: Scene, index: int) -> tuple[np.ndarray, np.ndarray]:
         """Depth (H, W) and probability (H, W) of view ``index``, float32 numpy."""
-        batch = view_batch(scene, index, self.config.num_source_views, self.device)
+        return self._estimate(view_batch(scene, index, self.config.num_source_views, self.device))
+
+    def infer_views(self, scene: Scene, indices: Sequence[int]
+                    ) -> Iterator[tuple[int, tuple[np.ndarray, np.ndarray] | Exception]]:
+        """``infer`` of each view in turn, reading the next view's images while the current one
+        is computed (one reader thread; image decoding releases the GIL). Yields (index,
+        (depth, prob)), or (index, the exception) for a view that could not be read or
+        inferred, and goes on with the next."""
+        read = functools.partial(view_batch, scene, num_source_views=self.config.num_source_views,
+                                 device=self.device)
+        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="d2hc-read") as reader:
+            pending = reader.submit(read, indices[0]) if indices else None
+            for k, index in enumerate(indices):
+                batch_future = pending
+                pending = reader.submit(read, indices[k + 1]) if k + 1 < len(indices) else None
+                try:
+                    yield index, self._estimate(batch_future.result())
+                except Exception as exc:  # recorded per view by the caller
+                    yield index, exc
+
+    def _estimate(self, batch: ViewBatch) -> tuple[np.ndarray, np.ndarray]:
         hyp = self.config.depth.hypotheses(batch.depth_min, batch.depth_max).float()
         if self.engine is not None:
             est = self.engine.estimate(batch.images, batch.K, batch.cam_from_world, hyp,

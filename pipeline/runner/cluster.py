@@ -31,34 +31,11 @@ def usable_cpus() -> int:
     return int(CPU_COUNT)
 
 
-# glibc mallopt parameters (malloc.h)
-_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
-
-
-def tune_malloc(trim_bytes: int = 256 << 20, mmap_bytes: int = 32 << 20) -> bool:
-    """Keep freed memory in this process (glibc only); True when applied.
-
-    Dask's nanny starts workers with MALLOC_TRIM_THRESHOLD_=65536, which also freezes glibc's
-    mmap threshold at 128 KiB: every large temporary tensor is then mapped and unmapped, and
-    page faults take more time than the arithmetic (measured here: the plane sweep at 256x192,
-    D=48 ran 2x slower alone and 6x slower with two workers). The stage tasks hold no data
-    between calls, so returning memory to the system at once buys nothing.
-    """
-    import ctypes
-    import ctypes.util
-
-    try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        return bool(libc.mallopt(_M_TRIM_THRESHOLD, trim_bytes)
-                    and libc.mallopt(_M_MMAP_THRESHOLD, mmap_bytes))
-    except (OSError, AttributeError):
-        return False
-
-
 class WorkerSetup(WorkerPlugin):
     """Prepare every worker for the stage tasks: glibc's malloc keeps freed memory
-    (``tune_malloc``), and torch's intra-op threads are ``torch_threads``, or when 0 the host's
-    CPUs divided among its task slots (the worker's threads times ``workers_per_host``)."""
+    (``pipeline.runtime.tune_malloc``), and torch's intra-op threads are ``torch_threads``, or
+    when 0 the host's CPUs divided among its task slots (the worker's threads times
+    ``workers_per_host``)."""
 
     name = "d2hc-worker-setup"
 
@@ -68,6 +45,8 @@ class WorkerSetup(WorkerPlugin):
 
     def setup(self, worker) -> None:
         import torch
+
+        from pipeline.runtime import tune_malloc
 
         tune_malloc()
         slots = max(1, worker.state.nthreads) * self.workers_per_host

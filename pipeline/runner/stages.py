@@ -118,10 +118,12 @@ def infer_task(ctx: RunContext, views: tuple[int, ...], *after) -> TaskReport:
     todo = [v for v in views if not store.is_done("infer", v)]
     skipped = [v for v in views if v not in todo]
     estimator = worker_estimator(ctx) if todo else None
-    for v in todo:
-        view_clock = time.perf_counter()
+    view_clock = time.perf_counter()
+    for v, result in estimator.infer_views(scene, todo) if todo else ():
         try:
-            depth, prob = estimator.infer(scene, v)
+            if isinstance(result, Exception):
+                raise result
+            depth, prob = result
             store.write_view("infer", v, depth=depth, prob=prob,
                              info={"label": scene.views[v].name,
                                    "seconds": round(time.perf_counter() - view_clock, 4)})
@@ -130,6 +132,7 @@ def infer_task(ctx: RunContext, views: tuple[int, ...], *after) -> TaskReport:
             log.warning("infer of view %s failed: %s", scene.views[v].name, exc)
             store.mark_failed("infer", v, exc, label=scene.views[v].name)
             failed.append(v)
+        view_clock = time.perf_counter()
     return _report("infer", f"infer-{views[0]}", started, clock, computed=tuple(computed),
                    skipped=tuple(skipped), failed=tuple(failed))
 

@@ -68,7 +68,10 @@ class TrainConfig:
     steps_per_epoch: int = 1000
     grad_clip_norm: float = 5.0
     precision: Literal["auto", "fp32", "bf16"] = "auto"
-    """auto = bf16 autocast on CPUs with AMX/AVX-512-bf16, AMP (fp16) on CUDA, else fp32."""
+    """auto = bf16 autocast on CUDA and on CPUs with AMX/AVX-512-bf16, else fp32."""
+    compile: bool = False
+    """Compile the training step (torch.compile, as inference does): 1.3x faster per step at
+    the shipped recipe's size on a CPU, after a few minutes of compiling once per process."""
     device: Literal["auto", "cpu", "cuda"] = "auto"
     torch_threads: int = 0
     seed: int = 0

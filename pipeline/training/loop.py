@@ -1,7 +1,8 @@
 """The training loop: samples -> DH-RMVSNet logits -> cross-entropy, with checkpoints and resume.
 
 Each step draws ``batch_size`` samples (several crops per step) from the scene pool, runs the
-training forward over the training depth sampling and applies Adam. Every ``checkpoint_every``
+training forward over the training depth sampling (``SweepEngine.logits``: the depth step the
+product's inference runs, compiled with ``compile``) and applies Adam. Every ``checkpoint_every``
 steps the model, optimizer, step, RNG states and the log so far are written atomically to
 ``OUT/last.pt``; ``--resume`` continues from it exactly. Every epoch the model is validated on
 held-out scenes at the test setting and ``OUT/curve.png`` is redrawn.
@@ -20,8 +21,10 @@ import numpy as np
 import torch
 
 from configs.loader import to_dict
+from model.inference import SweepEngine
 from model.loss import depth_classification_loss
 from model.network import DHRMVSNet
+from model.precision import cpu_supports_bf16
 from pipeline.checkpoints import read_checkpoint, save_checkpoint
 from pipeline.training.config import TrainConfig
 from pipeline.training.data import folder_scenes, synth_scene, synth_seeds
@@ -31,23 +34,12 @@ from pipeline.training.validate import plot_curves, validate
 log = logging.getLogger(__name__)
 
 
-def cpu_supports_bf16() -> bool:
-    """True on CPUs with AMX or AVX-512-bf16 (where bf16 autocast is much faster than fp32)."""
-    try:
-        flags = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return False
-    return " amx_bf16" in flags or " avx512_bf16" in flags
-
-
-def autocast_for(config: TrainConfig, device: torch.device):
-    """The autocast context the precision setting asks for on ``device``."""
-    precision = config.precision
-    if precision == "auto":
-        precision = "bf16" if (device.type == "cuda" or cpu_supports_bf16()) else "fp32"
-    if precision == "fp32":
-        return torch.autocast(device.type, enabled=False)
-    return torch.autocast(device.type, dtype=torch.bfloat16)
+def training_precision(config: TrainConfig, device: torch.device) -> str:
+    """The autocast precision of the training step: ``auto`` is bf16 on CUDA and on CPUs with
+    AMX / AVX-512-bf16 (no loss scaling needed, unlike fp16), fp32 elsewhere."""
+    if config.precision != "auto":
+        return config.precision
+    return "bf16" if (device.type == "cuda" or cpu_supports_bf16()) else "fp32"
 
 
 def learning_rate(config: TrainConfig, step: int) -> float:
@@ -98,6 +90,7 @@ def train(config: TrainConfig, out_dir: Path, resume: bool = False, max_steps: i
     torch.set_flush_denormal(True)
     torch.manual_seed(config.seed)
     net = DHRMVSNet(config.model).to(device)
+    engine = SweepEngine(net, training_precision(config, device), config.compile)
     optimizer = torch.optim.Adam(net.parameters(), lr=config.learning_rate)
     rng = np.random.default_rng(config.seed)
     step, history = 0, {"train": [], "val": []}
@@ -126,8 +119,7 @@ def train(config: TrainConfig, out_dir: Path, resume: bool = False, max_steps: i
             group["lr"] = learning_rate(config, step)
         batch = _to_tensors(collate([pool.draw(rng) for _ in range(config.batch_size)]), device)
         hyp = config.depth.hypotheses(batch["depth_min"], batch["depth_max"]).float()
-        with autocast_for(config, device):
-            logits = net(batch["images"], batch["K"], batch["cam_from_world"], hyp)
+        logits = engine.logits(batch["images"], batch["K"], batch["cam_from_world"], hyp)
         loss, stats = depth_classification_loss(logits, batch["gt_depth"], batch["depth_min"],
                                                 batch["depth_max"], config.depth)
         optimizer.zero_grad(set_to_none=True)

@@ -160,3 +160,29 @@ def test_planes_form_of_the_view_gate_equals_its_modules():
     sq = torch.rand(2, 8, 6, 7)
     compiled = torch.compile(gate)
     assert torch.allclose(compiled(sq), gate(sq), atol=1e-5)
+
+
+def test_compiled_training_forward_gives_the_eager_logits_and_gradients():
+    """``SweepEngine.logits`` compiled (what ``d2hc train --set compile=true`` runs) against the
+    eager training forward, in float32: same logits, same gradients."""
+    torch.manual_seed(0)
+    eager_net = load_model(DEFAULT_WEIGHTS)[0].train()
+    compiled_net = load_model(DEFAULT_WEIGHTS)[0].train()
+    B, V, H, W = 2, 3, 16, 24
+    images = torch.rand(B, V, 3, H, W)
+    K = torch.tensor([[20.0, 0, 11.5], [0, 20.0, 7.5], [0, 0, 1]]).expand(B, V, 3, 3).clone()
+    T = torch.eye(4).expand(B, V, 4, 4).clone()
+    T[:, 1, 0, 3], T[:, 2, 1, 3] = 0.2, -0.15
+    hyp = DepthSampling(4, "inverse_depth").hypotheses(torch.tensor([2.0, 3.0]),
+                                                        torch.tensor([8.0, 6.0]))
+    results = []
+    for net, compile in ((eager_net, False), (compiled_net, True)):
+        engine = SweepEngine(net, "fp32", compile=compile)
+        logits = engine.logits(images, K, T, hyp)
+        logits.logsumexp(dim=1).mean().backward()
+        assert engine.compiled == compile
+        results.append((logits.detach(), {n: p.grad for n, p in net.named_parameters()}))
+    (eager_logits, eager_grads), (fast_logits, fast_grads) = results
+    assert torch.allclose(fast_logits, eager_logits, atol=1e-4)
+    for name, grad in eager_grads.items():
+        assert torch.allclose(fast_grads[name], grad, rtol=1e-3, atol=1e-5), name

@@ -55,7 +55,8 @@ def test_prob_radius_and_refinements_reach_the_depth_maps(run_scene, tmp_path):
     depth3, prob3 = inference.DepthInferencer(vertex).infer(scene, 3)
     assert np.array_equal(depth0, depth1)
     assert (prob1 >= prob0 - 1e-6).all() and (prob1 > prob0 + 1e-3).mean() > 0.5
-    assert np.array_equal(prob1, prob2) and np.array_equal(prob1, prob3)
+    # the refinement leaves the probability as it is (to rounding: each is its own compiled graph)
+    assert np.allclose(prob1, prob2, rtol=0, atol=1e-6) and np.allclose(prob1, prob3, rtol=0, atol=1e-6)
     assert not np.array_equal(depth2, depth0) and not np.array_equal(depth3, depth0)
     assert not np.array_equal(depth3, depth2)
     # the local mean lies within one hypothesis step of the winner, the vertex within half
