@@ -18,7 +18,7 @@ Peak memory counts live tensors (``bench/memtrack.py``: exact on CPU, allocator 
 ``--fast`` adds the fast path (``SweepEngine(net, "auto", compile=True)``, what ``d2hc run``
 runs): its compiled kernels allocate outside torch's dispatcher, so on a CPU its peak is read
 from the kernel instead, per size and D in a fresh process: the resident-set high-water mark
-(``VmHWM``, reset through ``/proc/self/clear_refs`` after a warm-up of 2 depths at the same size
+(``VmHWM``, reset through ``/proc/self/clear_refs`` after a warm-up of 4 depths at the same size
 compiled everything) above the resident set at the reset, with glibc told to return every
 freed block at once. Beside it, the same path holding all D logits (then softmax, arg-max):
 the logits-volume baseline in the same precision.
@@ -132,7 +132,7 @@ def fast_child(width: int, height: int, depths: int, mode: str, views: int, thre
             prob = torch.softmax(engine.logits(images, K, T, hyp), dim=1)
             return prob.max(dim=1)
 
-    run(2)
+    run(4)     # compiles every graph (the arg-max's counters turn dynamic at the third step)
     Path("/proc/self/clear_refs").write_text("5")
     start = _status_mb("VmRSS")
     run(depths)
@@ -147,8 +147,7 @@ def fast_peak_mb(width: int, height: int, depths: int, mode: str, views: int, th
 
 
 def fast_table(views: int, threads: int) -> None:
-    print(f"
-fast path (compiled, {views} views): peak resident memory MB above the start of the run")
+    print(f"\nfast path (compiled, {views} views): peak resident memory MB above the start of the run")
     print(f"{'size':>9} {'D':>4} {'stream MB':>10}")
     for width, height in SIZES:
         peaks = {}

@@ -2,7 +2,7 @@
 
 Run: ``.venv/bin/python bench/speed.py [--sizes 384x288 768x576] [--depths 128] [--sources 4]
 [--threads 2] [--repeats 2] [--precision auto] [--device cpu|cuda] [--checkpoint FILE]
-[--no-demo] [--work /tmp/d2hc_speed]``
+[--no-demo | --demo-only] [--work /tmp/d2hc_speed]``
 
 For each size, a synthetic survey (``d2hc synth``, seed 4242) is rendered and one central view
 with its ``--sources`` best neighbours is read through the product's reader, then:
@@ -29,10 +29,8 @@ from __future__ import annotations
 import argparse
 import logging
 import shutil
-import time
 from pathlib import Path
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from torch.utils.flop_counter import FlopCounterMode
@@ -44,6 +42,7 @@ from pipeline.inference import view_batch
 from pipeline.runtime import tune_malloc
 from pipeline.readers import read_scene
 from pipeline.synth import synthesize_scene
+from planesweep import timed
 
 SEED = 4242
 CONV_OPS = {"cpu": "aten::mkldnn_convolution", "cuda": "aten::convolution"}
@@ -57,16 +56,6 @@ def survey_view(work: Path, width: int, height: int, sources: int, device: torch
     scene = read_scene(folder)
     index = max(range(len(scene)), key=lambda i: len(scene.neighbor_indices(i, sources)))
     return view_batch(scene, index, sources, device)
-
-
-def timed(fn, device: torch.device) -> float:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-    start = time.perf_counter()
-    fn()
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-    return time.perf_counter() - start
 
 
 def conv_flops_per_step(engine: SweepEngine, batch, hyp) -> int:
@@ -137,11 +126,7 @@ def bench_size(args, width: int, height: int, device: torch.device, checkpoint: 
     results = {}
     for _ in range(args.repeats):
         for name, engine in (("reference", reference), ("fast", fast)):
-            start = time.perf_counter()
-            results[name] = run(engine)
-            if device.type == "cuda":
-                torch.cuda.synchronize(device)
-            seconds[name].append(time.perf_counter() - start)
+            seconds[name].append(timed(lambda: results.update({name: run(engine)}), device))
     within, prob_diff = agreement(results["fast"], results["reference"], hyp)
     flops = conv_flops_per_step(reference, batch, hyp)
     fast_conv_s = conv_seconds_per_step(fast, batch, hyp, device)
@@ -176,39 +161,9 @@ def demo_infer_seconds(work: Path, precision: str) -> tuple[float, float]:
     return out[0], out[1]
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--sizes", nargs="+", default=["384x288", "768x576"])
-    parser.add_argument("--depths", type=int, default=128)
-    parser.add_argument("--sources", type=int, default=4)
-    parser.add_argument("--threads", type=int, default=2, help="torch threads (CPU)")
-    parser.add_argument("--repeats", type=int, default=2)
-    parser.add_argument("--precision", default="auto", help="the fast path's model.precision")
-    parser.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
-    parser.add_argument("--checkpoint", type=Path, default=DEFAULT_WEIGHTS)
-    parser.add_argument("--no-demo", action="store_true", help="skip the demo's infer stage")
-    parser.add_argument("--work", type=Path, default=Path("/tmp/d2hc_speed"))
-    args = parser.parse_args()
-    logging.basicConfig(level=logging.WARNING)
-    device = torch.device(args.device)
-    torch.set_num_threads(args.threads)
-    torch.set_flush_denormal(True)
-    tune_malloc()
-    if device.type == "cuda":
-        torch.backends.cudnn.benchmark = True
-    print(f"device {device}{' (' + torch.cuda.get_device_name(device) + ')' if device.type == 'cuda' else ''}, "
-          f"torch threads {torch.get_num_threads()}, D={args.depths}, {args.sources} source views, "
-          f"{args.checkpoint.name}, best of {args.repeats} alternate runs")
-    rows = []
-    for size in args.sizes:
-        width, height = (int(v) for v in size.lower().split("x"))
-        rows.append(bench_size(args, width, height, device, args.checkpoint))
-        r = rows[-1]
-        print(f"{r['size']}: reference {r['ref_s']:.2f} s, fast {r['fast_s']:.2f} s "
-              f"({r['dtype']}, compiled {r['compiled']}, compile {r['compile_s']:.1f} s)", flush=True)
-    D = args.depths
-    print(f"\n| size | reference s/view | fast s/view | speed-up | ms/step ref / fast | "
-          f"depth within 1 step | mean |prob diff| |")
+def print_tables(rows: list[dict], D: int, device: torch.device) -> None:
+    print("\n| size | reference s/view | fast s/view | speed-up | ms/step ref / fast | "
+          "depth within 1 step | mean |prob diff| |")
     print("| --- | --- | --- | --- | --- | --- | --- |")
     for r in rows:
         print(f"| {r['size']} | {r['ref_s']:.2f} | {r['fast_s']:.2f} | **{r['ref_s'] / r['fast_s']:.2f}x** | "
@@ -228,6 +183,41 @@ def main() -> None:
             print(f"| {r['size']} | {r['fast_s']:.2f} | {r['peak_gpu_gb']:.2f} |")
     print(f"\ngoal: >= 4x per view at every size (8x the aim): "
           f"{'met' if all(r['ref_s'] / r['fast_s'] >= 4 for r in rows) else 'NOT met'}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sizes", nargs="+", default=["384x288", "768x576"])
+    parser.add_argument("--depths", type=int, default=128)
+    parser.add_argument("--sources", type=int, default=4)
+    parser.add_argument("--threads", type=int, default=2, help="torch threads (CPU)")
+    parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--precision", default="auto", help="the fast path's model.precision")
+    parser.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
+    parser.add_argument("--checkpoint", type=Path, default=DEFAULT_WEIGHTS)
+    parser.add_argument("--no-demo", action="store_true", help="skip the demo's infer stage")
+    parser.add_argument("--demo-only", action="store_true", help="only the demo's infer stage")
+    parser.add_argument("--work", type=Path, default=Path("/tmp/d2hc_speed"))
+    args = parser.parse_args()
+    logging.basicConfig(level=logging.WARNING)
+    device = torch.device(args.device)
+    torch.set_num_threads(args.threads)
+    torch.set_flush_denormal(True)
+    tune_malloc()
+    if device.type == "cuda":
+        torch.backends.cudnn.benchmark = True
+    name = f" ({torch.cuda.get_device_name(device)})" if device.type == "cuda" else ""
+    print(f"device {device}{name}, torch threads {torch.get_num_threads()}, D={args.depths}, "
+          f"{args.sources} source views, {args.checkpoint.name}, best of {args.repeats} alternate runs")
+    rows = []
+    for size in ([] if args.demo_only else args.sizes):
+        width, height = (int(v) for v in size.lower().split("x"))
+        rows.append(bench_size(args, width, height, device, args.checkpoint))
+        r = rows[-1]
+        print(f"{r['size']}: reference {r['ref_s']:.2f} s, fast {r['fast_s']:.2f} s "
+              f"({r['dtype']}, compiled {r['compiled']}, compile {r['compile_s']:.1f} s)", flush=True)
+    if rows:
+        print_tables(rows, args.depths, device)
     if not args.no_demo and device.type == "cpu":
         before, after = demo_infer_seconds(args.work, args.precision)
         print(f"\nmake demo, infer stage task seconds: reference settings {before:.1f} s, "

@@ -36,6 +36,8 @@ model:
   precision: auto
   # Network: compile the depth step with torch.compile (inductor; needs a C++ compiler on CPUs),
   # once per process and image size; false (or a failed compile, logged) runs it eagerly.
+  # With both defaults a view takes 1/5 of the fp32 eager time on a 2-core AVX-512-bf16 CPU
+  # (README, "Fast inference").
   compile: true
   # torch intra-op threads per process; 0 = the cores of the worker (all cores outside Dask).
   torch_threads: 0

@@ -102,4 +102,4 @@ class GatedCost(nn.Module):
             count += n
         if total is None:
             raise ValueError("GatedCost needs at least one source view")
-        return total / count
+        return total.div_(count)

@@ -1,16 +1,16 @@
 """Streaming depth inference: the per-depth step of DH-RMVSNet without holding the volume.
 
-``SweepEngine`` runs the sweep for one network on one device, as fast as that device allows:
+``SweepEngine`` runs the sweep of one network on one device, as fast as that device allows:
 - convolutions in reduced precision under autocast (``model.precision``), the accuracy-critical
   parts in float32 (the modules' ``Precision:`` notes);
 - weights, features and recurrent state channels-last, with no layout change inside a step;
-- the depth step compiled by ``torch.compile`` (inductor): it fuses the four-tap gathers of all
-  source views, the cost, the GroupNorms and the LSTM gate arithmetic into a few loops between
-  the convolutions. Compiling happens once per image size and process (inductor's on-disk cache
-  makes later processes quick). Where compiling is unavailable or fails, the engine says so in
-  the log and runs the same step eagerly.
-``estimate_depth`` is the plain path: float32, eager, the network's layout as it is (the
-reference the fast path is measured and tested against).
+- DRENet, the depth step and the running arg-max compiled by ``torch.compile`` (inductor): it
+  fuses the four-tap gathers of all source views, the cost, the GroupNorms and the LSTM gate
+  arithmetic into a few loops between the convolutions. Compiling happens once per image size
+  and process (inductor's on-disk cache makes later processes quick). Where compiling is
+  unavailable or fails, the engine says so in the log and runs the same step eagerly.
+The same engine gives the training forward (``SweepEngine.logits``). ``estimate_depth`` is the
+plain path: float32, eager (the reference the fast path is measured and tested against).
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ REFINEMENTS = ("none", "local_mean", "parabola")
 
 
 class _Recompute(Exception):
-    """Raised by ``SweepEngine.step`` after a compile failure changed the engine's settings."""
+    """Raised by ``SweepEngine._run`` after a compile failure turned the engine eager."""
 
 
 @dataclass(frozen=True)

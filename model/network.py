@@ -99,13 +99,17 @@ class DHRMVSNet(nn.Module):
         check_inputs(images, K, cam_from_world)
         B, V, _, H, W = images.shape
         normalized = normalize_images(images)
-        # One view at a time, each written into the stacked source tensor as it comes: the peak
-        # of DRENet's activations is that of a single view, and no features are held twice.
-        ref = extract(normalized[:, 0])
-        src = _stacked_like(ref, V - 1, source_border)
-        inside = src[..., source_border:source_border + H, source_border:source_border + W]
+        # One view at a time, each written into the stacked source tensor as it comes, the
+        # reference last: the peak is the sources' features and one view's DRENet activations.
+        src = inside = None
         for v in range(1, V):
-            inside[:, v - 1] = extract(normalized[:, v])
+            features = extract(normalized[:, v])
+            if src is None:
+                src = _stacked_like(features, V - 1, source_border)
+                inside = src[..., source_border:source_border + H, source_border:source_border + W]
+            inside[:, v - 1] = features
+            del features
+        ref = extract(normalized[:, 0])
         warper = HomographyWarper(K, cam_from_world, H, W, dtype=torch.float32, border=source_border)
         return SweepContext(ref, src, warper)
 

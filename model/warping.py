@@ -52,7 +52,9 @@ class HomographyWarper:
 
     ``warper(src, depth)`` with depth (B,) (one fronto-parallel plane per batch item) or
     (B, H, W) (per-pixel depth) returns (B, N, C, H, W); ``warper.warp_view(features, j, depth)``
-    warps source view j's (B, C, H, W) features alone.
+    warps source view j's (B, C, H, W) features alone. The source maps it is given carry
+    ``border`` zero pixels on every side (``MIN_GATHER_BORDER`` lets the compiled gather read
+    its taps unchecked); H, W are the reference's size.
     """
 
     def __init__(self, K: torch.Tensor, cam_from_world: torch.Tensor, height: int, width: int,

@@ -12,9 +12,7 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
