@@ -7,7 +7,7 @@ synth:
   first_seed: 1000
   num_scenes: 40
   views_per_scene: 20
-  size: [384, 288]
+  sizes: [[384, 288]]
   new_scene_every_steps: 100
   initial_scenes: 3
 samples:
@@ -18,7 +18,7 @@ depth: {num_depths: 64, spacing: inverse_depth}
 validation:
   synth_seeds: [9000, 9001]
   views_per_scene: 12
-  size: [384, 288]
+  sizes: [[384, 288]]
   reference_views: 2
   depth: {num_depths: 128, spacing: inverse_depth}
   num_source_views: 4

@@ -18,8 +18,9 @@ class SynthData:
     num_scenes: int = 40
     """Scenes used for training; a new one is generated every ``new_scene_every_steps``."""
     views_per_scene: int = 20
-    size: tuple[int, int] = (384, 288)
-    """(width, height) the scenes are rendered at."""
+    sizes: tuple[tuple[int, int], ...] = ((384, 288),)
+    """(width, height) the scenes are rendered at: scene k of the pool at sizes[k % len(sizes)]
+    (several sizes train on several ground sample distances)."""
     new_scene_every_steps: int = 100
     initial_scenes: int = 4
     config: str | None = None
@@ -42,7 +43,9 @@ class Validation:
 
     synth_seeds: tuple[int, ...] = (9000, 9001)
     views_per_scene: int = 12
-    size: tuple[int, int] = (384, 288)
+    sizes: tuple[tuple[int, int], ...] = ((384, 288),)
+    """Every seed is rendered at each of these (width, height); metrics are given per size and
+    pooled."""
     reference_views: int = 2
     """Views evaluated per scene."""
     depth: DepthSampling = field(default_factory=lambda: DepthSampling(128, "inverse_depth"))

@@ -58,9 +58,10 @@ class ScenePool:
         data = self.config.synth
         if data is None:
             return
-        for seed in synth_seeds(data, step):
+        for k, seed in enumerate(synth_seeds(data, step)):
             if seed not in self.synth_samplers:
-                scene = synth_scene(self.cache_dir, seed, data.views_per_scene, data.size, data.config)
+                size = data.sizes[k % len(data.sizes)]
+                scene = synth_scene(self.cache_dir, seed, data.views_per_scene, size, data.config)
                 self.synth_samplers[seed] = SceneSamples(scene, self.config.samples)
 
     def draw(self, rng: np.random.Generator):
@@ -89,6 +90,8 @@ def train(config: TrainConfig, out_dir: Path, resume: bool = False, max_steps: i
     torch.manual_seed(config.seed)
     net = DHRMVSNet(config.model).to(device)
     engine = SweepEngine(net, training_precision(config, device), config.compile)
+    # validation as inference runs: the fast path when compiling, else the fp32 reference
+    validation_engine = SweepEngine(net, "auto" if config.compile else "fp32", config.compile)
     optimizer = torch.optim.Adam(net.parameters(), lr=config.learning_rate)
     rng = np.random.default_rng(config.seed)
     step, history = 0, {"train": [], "val": []}
@@ -139,7 +142,11 @@ def train(config: TrainConfig, out_dir: Path, resume: bool = False, max_steps: i
             window, tick = [], now
         if step % config.steps_per_epoch == 0 or step == end:
             net.eval()
-            metrics = validate(net, config, out_dir.parent / "scene_cache", device)
+            try:
+                metrics = validate(validation_engine, config, out_dir.parent / "scene_cache", device)
+            except Exception as exc:   # the steps trained so far are saved all the same
+                log.error("validation at step %d failed: %s", step, exc)
+                metrics = {"error": f"{type(exc).__name__}: {exc}"}
             net.train()
             history["val"].append({"step": step, **metrics})
             log.info("validation at step %d: %s", step, json.dumps(metrics))

@@ -8,33 +8,46 @@ import numpy as np
 import torch
 
 from fusion.metrics import depth_metrics
-from model.inference import estimate_depth
+from model.inference import SweepEngine
 from pipeline.image_io import read_depth_gt
 from pipeline.inference import view_batch
 from pipeline.training.config import TrainConfig
 from pipeline.training.data import synth_scene
 
 
-def validate(net, config: TrainConfig, cache_dir: Path, device: torch.device) -> dict[str, float]:
-    """Depth metrics (before filtering) over ``reference_views`` views of each held-out scene.
+def validate(engine: SweepEngine, config: TrainConfig, cache_dir: Path, device: torch.device
+             ) -> dict[str, float]:
+    """Depth metrics (before filtering) over ``reference_views`` views of each held-out scene,
+    estimated by ``engine`` (the training network in eval mode).
 
-    Views are spread evenly over each scene; GT-valid pixels of all views are pooled.
+    Views are spread evenly over each scene; GT-valid pixels are pooled over all scenes (keys
+    ``within_1pct`` ...) and, with several sizes, also per size (``within_1pct@768x576`` ...).
     """
     val = config.validation
-    preds, gts = [], []
-    for seed in val.synth_seeds:
-        scene = synth_scene(cache_dir, seed, val.views_per_scene, val.size, config.synth.config
-                            if config.synth else None)
-        picks = np.linspace(0, len(scene) - 1, val.reference_views).round().astype(int)
-        for index in picks:
-            batch = view_batch(scene, int(index), val.num_source_views, device)
-            hyp = val.depth.hypotheses(batch.depth_min, batch.depth_max).float()
-            est = estimate_depth(net, batch.images.float(), batch.K, batch.cam_from_world, hyp)
-            preds.append(est.depth[0].cpu().numpy())
-            gts.append(read_depth_gt(scene.views[int(index)]))
-    metrics = depth_metrics(np.concatenate([p.ravel() for p in preds]),
-                            np.concatenate([g.ravel() for g in gts]))
-    return {k: float(v) for k, v in metrics.items() if k.startswith(("abs_rel", "within"))}
+    preds, gts = {}, {}
+    for size in val.sizes:
+        key = f"{size[0]}x{size[1]}"
+        preds[key], gts[key] = [], []
+        for seed in val.synth_seeds:
+            scene = synth_scene(cache_dir, seed, val.views_per_scene, size,
+                                config.synth.config if config.synth else None)
+            picks = np.linspace(0, len(scene) - 1, val.reference_views).round().astype(int)
+            for index in picks:
+                batch = view_batch(scene, int(index), val.num_source_views, device)
+                hyp = val.depth.hypotheses(batch.depth_min, batch.depth_max).float()
+                est = engine.estimate(batch.images.float(), batch.K, batch.cam_from_world, hyp)
+                preds[key].append(est.depth[0].cpu().numpy().ravel())
+                gts[key].append(read_depth_gt(scene.views[int(index)]).ravel())
+
+    def metrics(p, g, suffix=""):
+        found = depth_metrics(np.concatenate(p), np.concatenate(g))
+        return {k + suffix: float(v) for k, v in found.items() if k.startswith(("abs_rel", "within"))}
+
+    out = metrics([a for k in preds for a in preds[k]], [a for k in gts for a in gts[k]])
+    if len(val.sizes) > 1:
+        for key in preds:
+            out.update(metrics(preds[key], gts[key], f"@{key}"))
+    return out
 
 
 def plot_curves(history: dict, path: Path) -> None:
@@ -53,10 +66,14 @@ def plot_curves(history: dict, path: Path) -> None:
         twin = axes[0].twinx()
         twin.plot(steps, [e["bin_accuracy"] for e in train], lw=0.8, color="tab:orange", label="bin accuracy")
         twin.set_ylabel("bin accuracy")
+    val = [e for e in val if "within_1pct" in e]          # failed validations have no metrics
     if val:
         steps = [e["step"] for e in val]
-        for key in ("within_0.5pct", "within_1pct", "within_2pct"):
-            axes[1].plot(steps, [e[key] for e in val], marker="o", label=key.replace("_", " "))
+        keys = ["within_0.5pct", "within_1pct", "within_2pct"]
+        keys += sorted(k for k in val[-1] if k.startswith("within_1pct@"))
+        for key in keys:
+            axes[1].plot(steps, [e.get(key, np.nan) for e in val], marker="o",
+                         label=key.replace("_", " "))
         axes[1].set_xlabel("step")
         axes[1].set_ylabel("share of valid pixels (held-out scenes)")
         axes[1].set_ylim(0, 1)

@@ -17,9 +17,9 @@ from pipeline.training.loop import train
 from pipeline.training.samples import SampleSpec, SceneSamples, _source_window
 
 TINY = [
-    "synth.views_per_scene=6", "synth.size=[96, 72]", "synth.initial_scenes=1", "synth.num_scenes=1",
+    "synth.views_per_scene=6", "synth.sizes=[[96, 72]]", "synth.initial_scenes=1", "synth.num_scenes=1",
     "samples.crop_size=[48, 32]", "depth.num_depths=8", "batch_size=2", "steps_per_epoch=2",
-    "validation.synth_seeds=[9100]", "validation.views_per_scene=5", "validation.size=[96, 72]",
+    "validation.synth_seeds=[9100]", "validation.views_per_scene=5", "validation.sizes=[[96, 72]]",
     "validation.reference_views=1", "validation.depth.num_depths=8", "validation.num_source_views=2",
     "checkpoint_every_steps=1", "log_every_steps=1", "warmup_steps=1",
 ]
@@ -109,3 +109,14 @@ def test_source_window_contains_the_projected_crop_centre(scene):
             assert sx - 0.5 <= u <= sx + w - 0.5 and sy - 0.5 <= v <= sy + h - 0.5
             checked += 1
     assert checked >= 3
+
+
+def test_a_failing_validation_loses_no_steps(tmp_path):
+    """No validation scenes (a folder-only run without synthetic seeds, say): the error is
+    logged and kept in the history, and the trained steps are saved."""
+    config = _tiny_config("validation.synth_seeds=[]", "steps=2", "precision=fp32")
+    train(config, tmp_path / "run")
+    state = read_checkpoint(tmp_path / "run" / "last.pt")
+    assert state["extra"]["step"] == 2
+    history = json.loads(state["extra"]["history"])
+    assert "error" in history["val"][-1] and (tmp_path / "run" / "curve.png").is_file()
