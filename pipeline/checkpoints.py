@@ -21,6 +21,7 @@ from configs.loader import build_dataclass, load_yaml, to_dict
 from model.config import ModelConfig
 from model.network import DHRMVSNet
 from model.released import convert_released_state_dict
+from pipeline.io.atomic import atomic_write
 
 FORMAT = "d2hc-checkpoint"
 VERSION = 1
@@ -39,9 +40,8 @@ def save_checkpoint(path: str | os.PathLike, net: DHRMVSNet, metadata: dict | No
                "metadata": dict(metadata or {})}
     if extra:
         payload["extra"] = extra
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
+    with atomic_write(path) as f:
+        torch.save(payload, f)
 
 
 def export_weights(checkpoint: str | os.PathLike, out: str | os.PathLike,

@@ -12,6 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.io.atomic import atomic_write
+
 
 def read_pfm(path: str | os.PathLike) -> np.ndarray:
     """Read a PFM file into a (H, W) or (H, W, 3) float32 array, rows top to bottom."""
@@ -51,8 +53,6 @@ def write_pfm(path: str | os.PathLike, array: np.ndarray) -> None:
     else:
         raise ValueError(f"{path}: PFM holds (H, W) or (H, W, 3) arrays, got shape {array.shape}")
     height, width = array.shape[:2]
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
+    with atomic_write(path) as f:
         f.write(kind + b"\n" + f"{width} {height}\n".encode() + b"-1.0\n")
         f.write(np.ascontiguousarray(array[::-1]).tobytes())
-    os.replace(tmp, path)

@@ -16,6 +16,8 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 
+from pipeline.io.atomic import atomic_write
+
 _STANDARD = ("positions", "colors", "normals")
 _ATTRIBUTE_DTYPES = (np.float32, np.float64, np.int32, np.uint8, np.int8, np.int16, np.uint16,
                      np.uint32)
@@ -80,11 +82,9 @@ def write_ply(path: str | os.PathLike, cloud: PlyCloud) -> None:
         record[name] = values
     header = ["ply", "format binary_little_endian 1.0", f"element vertex {count}"]
     header += [f"property {_PLY_TYPES[values.dtype.type]} {name}" for name, values in columns]
-    tmp = path.with_name(path.name + ".tmp.ply")
-    with open(tmp, "wb") as f:
+    with atomic_write(path) as f:
         f.write(("\n".join(header + ["end_header"]) + "\n").encode())
-        record.tofile(f)
-    os.replace(tmp, path)
+        f.write(record.tobytes())
 
 
 def read_ply(path: str | os.PathLike) -> PlyCloud:

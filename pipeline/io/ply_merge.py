@@ -12,10 +12,11 @@ from __future__ import annotations
 
 import os
 import shutil
-import uuid
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+
+from pipeline.io.atomic import atomic_write
 
 _SIZES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2,
           "uint16": 2, "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4,
@@ -105,17 +106,10 @@ def merge_ply_files(paths: Sequence[str | os.PathLike], out_path: str | os.PathL
         properties = headers[0][1].properties if headers else (
             ("double", "x"), ("double", "y"), ("double", "z"))
     total = sum(h.count for _, h in filled)
-    tmp = out_path.with_name(f".{out_path.name}.{uuid.uuid4().hex}.tmp")
-    try:
-        with open(tmp, "wb") as out:
-            out.write(_header_bytes(total, properties, comment))
-            for p, h in filled:
-                with open(p, "rb") as f:
-                    f.seek(h.body_offset)
-                    shutil.copyfileobj(f, out, block_bytes)
-            out.flush()
-            os.fsync(out.fileno())
-        os.replace(tmp, out_path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    with atomic_write(out_path) as out:
+        out.write(_header_bytes(total, properties, comment))
+        for p, h in filled:
+            with open(p, "rb") as f:
+                f.seek(h.body_offset)
+                shutil.copyfileobj(f, out, block_bytes)
     return total

@@ -23,7 +23,6 @@ import logging
 import os
 import socket
 import time
-import uuid
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -33,6 +32,7 @@ import numpy as np
 from configs.loader import to_dict
 from pipeline.config import STAGE_SECTIONS, RunConfig, config_yaml, stage_config
 from pipeline.fingerprint import config_fingerprint, file_fingerprint, scene_fingerprint
+from pipeline.io.atomic import write_text_atomic
 from pipeline.runner import cluster as clusters
 from pipeline.runner import plan as planning
 from pipeline.runner.execute import DependencyFailed, Outcome, Progress, run_in_process, run_on_dask
@@ -91,14 +91,6 @@ class RunSummary:
 
 
 # --- preparing the run folder -------------------------------------------------------------------
-def _write_text_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
-    try:
-        tmp.write_text(text)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-
 
 def read_run_state(out: str | os.PathLike) -> dict | None:
     """``OUT/run.json`` (state, pid, host, times), or None before the first run."""
@@ -125,7 +117,7 @@ def driver_alive(state: dict | None) -> bool:
 
 
 def _write_run_state(out: Path, state: dict) -> None:
-    _write_text_atomic(out / RUN_STATE_FILE, json.dumps(state, indent=1))
+    write_text_atomic(out / RUN_STATE_FILE, json.dumps(state, indent=1))
 
 
 def scene_size(scene: Scene) -> tuple[int, int]:
@@ -193,7 +185,7 @@ def prepare_run(scene_path: str | os.PathLike, out: str | os.PathLike, config: R
     resumed = (out / "store.zarr" / "zarr.json").exists()
     store = RunStore.create_or_open(out, len(scene), height, width, prints, to_dict(config),
                                     restart_from=restart_from)
-    _write_text_atomic(out / CONFIG_FILE, "# resolved config of the last d2hc run in this folder\n"
+    write_text_atomic(out / CONFIG_FILE, "# resolved config of the last d2hc run in this folder\n"
                        + config_yaml(config))
     frame = ground_frame_from_cameras(np.stack([v.cam_from_world for v in scene.views]),
                                       method=config.ground.up_method)

@@ -8,11 +8,12 @@ from __future__ import annotations
 
 import json
 import os
-import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
 from tiling import TileGrid
+
+from pipeline.io.atomic import write_text_atomic
 
 TILE_PLAN_FILE = "tiles.json"
 TILE_DIR = "tiles"
@@ -66,13 +67,7 @@ def tile_path(out: str | os.PathLike, tile_id: str) -> Path:
 
 def write_tile_plan(out: str | os.PathLike, plan: TilePlan) -> None:
     """Write ``OUT/tiles.json`` through a temporary file and a rename."""
-    path = tile_plan_path(out)
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
-    try:
-        tmp.write_text(json.dumps(plan.to_dict()))
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    write_text_atomic(tile_plan_path(out), json.dumps(plan.to_dict()))
 
 
 def read_tile_plan(out: str | os.PathLike) -> TilePlan | None:

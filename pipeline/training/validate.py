@@ -10,6 +10,7 @@ import torch
 from fusion.metrics import depth_metrics
 from model.inference import SweepEngine
 from pipeline.image_io import read_depth_gt
+from pipeline.io.atomic import atomic_write
 from pipeline.inference import view_batch
 from pipeline.training.config import TrainConfig
 from pipeline.training.data import synth_scene
@@ -79,7 +80,6 @@ def plot_curves(history: dict, path: Path) -> None:
         axes[1].set_ylim(0, 1)
         axes[1].legend()
     fig.tight_layout()
-    tmp = path.with_name(path.name + ".tmp.png")
-    fig.savefig(tmp, dpi=90)
+    with atomic_write(path) as f:
+        fig.savefig(f, dpi=90, format="png")
     plt.close(fig)
-    tmp.replace(path)
