@@ -63,7 +63,13 @@ def read_checkpoint(path: str | os.PathLike) -> dict:
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # unpickling errors come in many types
-        raise ValueError(f"{path}: not a loadable checkpoint ({exc})") from exc
+        if "GLOBAL" in str(exc) or "Unsupported global" in str(exc):   # a class or function
+            raise ValueError(f"{path}: refused: the file holds objects other than tensors and "
+                             "plain values, and d2hc loads checkpoints weights-only (it never runs "
+                             "code from one); expected a d2hc or released D2HC-RMVSNet checkpoint"
+                             ) from exc
+        raise ValueError(f"{path}: not a loadable checkpoint ({type(exc).__name__}); expected a "
+                         "torch.save file of a d2hc or released D2HC-RMVSNet model") from exc
 
 
 def load_model(path: str | os.PathLike, device: str | torch.device = "cpu") -> tuple[DHRMVSNet, dict]:

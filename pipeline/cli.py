@@ -1,4 +1,12 @@
-"""The ``d2hc`` console script: a thin dispatcher over ``pipeline.commands``."""
+"""The ``d2hc`` console script: a thin dispatcher over ``pipeline.commands``.
+
+Errors end in one line on stderr, never a traceback unless ``--debug`` is given:
+- exit 2: usage, config and input errors (a file, field or flag named, with what was found
+  and what was expected): ValueError, KeyError, FileNotFoundError and the OSErrors of paths
+  (not a directory, permission denied...);
+- exit 1: anything else (a crash), with its type and message.
+Commands return their own status otherwise (``d2hc run``: 0 complete, 3 incomplete).
+"""
 
 from __future__ import annotations
 
@@ -6,9 +14,15 @@ import argparse
 import importlib
 import logging
 import sys
+import traceback
 
 # Subcommand modules under pipeline.commands, in the order ``d2hc --help`` lists them.
 COMMANDS = ("info", "convert", "synth", "depth", "eval", "train", "run", "status")
+
+EXIT_CRASH, EXIT_USAGE = 1, 2
+# OSErrors that a user fixes in the paths or files they gave
+_PATH_ERRORS = (FileNotFoundError, NotADirectoryError, IsADirectoryError, PermissionError,
+                FileExistsError)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -16,6 +30,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="d2hc", description="Dense aerial reconstruction with D2HC-RMVSNet, tiled on Dask.")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    parser.add_argument("--debug", action="store_true",
+                        help="print the traceback of an error (and debug logging)")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in COMMANDS:
         importlib.import_module(f"pipeline.commands.{name}").register(sub)
@@ -25,14 +41,25 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Parse ``argv`` and run the chosen command; returns the process exit status."""
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+    logging.basicConfig(level=logging.DEBUG if args.verbose or args.debug else logging.INFO,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s", datefmt="%H:%M:%S")
     try:
         return int(args.func(args) or 0)
-    except (FileNotFoundError, ValueError, KeyError) as exc:  # user errors: one clear line
-        logging.getLogger("d2hc").debug("failure", exc_info=True)
-        print(f"d2hc {args.command}: error: {exc}", file=sys.stderr)
-        return 2
+    except (ValueError, KeyError, *_PATH_ERRORS) as exc:   # user errors: one clear line
+        _report(args, "error", exc if not isinstance(exc, KeyError) else exc.args[0])
+        return EXIT_USAGE
+    except Exception as exc:
+        _report(args, "crashed", f"{type(exc).__name__}: {exc}")
+        if not args.debug:
+            print(f"d2hc {args.command}: (run with --debug for the traceback)", file=sys.stderr)
+        return EXIT_CRASH
+
+
+def _report(args: argparse.Namespace, kind: str, message) -> None:
+    if args.debug:
+        traceback.print_exc()
+    first = str(message).strip().splitlines()
+    print(f"d2hc {args.command}: {kind}: {first[0] if first else message}", file=sys.stderr)
 
 
 if __name__ == "__main__":

@@ -32,6 +32,8 @@ import numpy as np
 from configs.loader import to_dict
 from pipeline.config import STAGE_SECTIONS, RunConfig, config_yaml, stage_config
 from pipeline.fingerprint import config_fingerprint, file_fingerprint, scene_fingerprint
+from pipeline.disk import (RunFolderError, check_run_folder, disk_error_message, folder_bytes,
+                           is_disk_error, run_bytes_estimate, warn_if_short_of_space)
 from pipeline.io.atomic import write_text_atomic
 from pipeline.runner import cluster as clusters
 from pipeline.runner import plan as planning
@@ -117,7 +119,13 @@ def driver_alive(state: dict | None) -> bool:
 
 
 def _write_run_state(out: Path, state: dict) -> None:
-    write_text_atomic(out / RUN_STATE_FILE, json.dumps(state, indent=1))
+    """``OUT/run.json``; on a full disk only logged (the error that filled it is the one to tell)."""
+    try:
+        write_text_atomic(out / RUN_STATE_FILE, json.dumps(state, indent=1))
+    except OSError as exc:
+        if not is_disk_error(exc):
+            raise
+        log.warning("could not write %s: %s", out / RUN_STATE_FILE, exc)
 
 
 def scene_size(scene: Scene) -> tuple[int, int]:
@@ -168,6 +176,7 @@ def prepare_run(scene_path: str | os.PathLike, out: str | os.PathLike, config: R
 
     config = replace(config, model=resolve_estimator(config.model))
     out, scene_path = Path(out).resolve(), Path(scene_path).resolve()
+    check_run_folder(out)
     state = read_run_state(out) if out.exists() else None
     if driver_alive(state):
         raise ValueError(f"{out} is in use by another d2hc run (pid {state['pid']}, started "
@@ -180,6 +189,8 @@ def prepare_run(scene_path: str | os.PathLike, out: str | os.PathLike, config: R
     if len(scene) == 0:
         raise ValueError(f"scene {scene_path} has no views")
     height, width = scene_size(scene)
+    warn_if_short_of_space(out, run_bytes_estimate(len(scene), height, width) - folder_bytes(out),
+                           log)
     checkpoint = checkpoint_fingerprint(config)
     prints = fingerprints(scene, config, checkpoint)
     resumed = (out / "store.zarr" / "zarr.json").exists()
@@ -235,6 +246,8 @@ class _Phases:
             entry["task_s"] += outcome.report.seconds
             return
         error = outcome.error
+        if is_disk_error(error):
+            raise error            # a full or read-only disk stops the run (run_pipeline says so)
         message = str(error) if isinstance(error, DependencyFailed) else error
         log.warning("task %s failed: %s: %s", outcome.task.key, type(error).__name__, error)
         if stage.startswith("verify_"):
@@ -374,6 +387,23 @@ def run_pipeline(scene_path: str | os.PathLike, out: str | os.PathLike, config: 
     and the run goes on; ``RunSummary.complete`` says whether every stage finished.
     """
     clock, started = time.perf_counter(), time.time()
+    try:
+        return _run_pipeline(scene_path, out, config, restart_from, client, progress, clock,
+                             started)
+    except OSError as exc:
+        if not is_disk_error(exc):
+            raise
+        needed = None
+        try:
+            shape = RunStore.open(out).shape
+            needed = run_bytes_estimate(*shape)
+        except (OSError, ValueError):
+            pass
+        raise RunFolderError(disk_error_message(exc, Path(out).resolve(), needed)) from exc
+
+
+def _run_pipeline(scene_path, out, config, restart_from, client, progress, clock, started
+                  ) -> RunSummary:
     run = prepare_run(scene_path, out, config, restart_from)
     out = Path(run.ctx.out)
     state = {"state": "running", "pid": os.getpid(), "host": socket.gethostname(),

@@ -29,6 +29,7 @@ import torch
 from fusion.backproject import view_points
 from fusion.consistency import FilterResult, filter_depth
 from fusion.voxel import VoxelGroups, voxel_centres, voxel_index
+from pipeline.disk import is_disk_error
 from pipeline.fingerprint import config_fingerprint, scene_fingerprint
 from pipeline.runner.plan import RunContext, TaskReport
 from pipeline.runner.tileplan import TILE_DIR, TileEntry, TilePlan, tile_path, write_tile_plan
@@ -129,6 +130,8 @@ def infer_task(ctx: RunContext, views: tuple[int, ...], *after) -> TaskReport:
                                    "seconds": round(time.perf_counter() - view_clock, 4)})
             computed.append(v)
         except Exception as exc:  # recorded per view, the others go on
+            if is_disk_error(exc):
+                raise      # not the view's fault: the run stops and says so
             log.warning("infer of view %s failed: %s", scene.views[v].name, exc)
             store.mark_failed("infer", v, exc, label=scene.views[v].name)
             failed.append(v)
@@ -196,6 +199,8 @@ def filter_task(ctx: RunContext, views: tuple[int, ...], *after) -> TaskReport:
             computed.append(v)
             points += int(arrays["num_points"])
         except Exception as exc:
+            if is_disk_error(exc):
+                raise
             log.warning("filter of view %s failed: %s", scene.views[v].name, exc)
             store.mark_failed("filter", v, exc, label=scene.views[v].name)
             failed.append(v)
@@ -338,6 +343,8 @@ def fuse_task(ctx: RunContext, tile: int, tile_id: str, views: tuple[int, ...], 
         write_ply(path, cloud)
         store.mark_done("fuse", tile_id, {"num_points": len(cloud), "num_views": len(views)})
     except Exception as exc:
+        if is_disk_error(exc):
+            raise
         log.warning("fuse of tile %s failed: %s", tile_id, exc)
         store.mark_failed("fuse", tile_id, exc)
         return _report("fuse", tile_id, started, clock, failed=(tile_id,))
@@ -371,6 +378,8 @@ def merge_task(ctx: RunContext, tile_ids: tuple[str, ...], *after) -> TaskReport
         store.mark_done("merge", "run", {"num_points": total, "num_tiles": len(tile_ids),
                                          "path": str(out)})
     except Exception as exc:
+        if is_disk_error(exc):
+            raise
         store.mark_failed("merge", "run", exc)
         return _report("merge", "merge", started, clock, failed=("run",))
     return _report("merge", "merge", started, clock, computed=("run",), num_points=total)
