@@ -131,6 +131,8 @@ cluster:
   # Dask scheduler to connect to (tcp://host:8786); null = start a LocalCluster;
   # "synchronous" = run every task in the driver process, one after another.
   scheduler_address: null
+  # Seconds to wait for the scheduler at scheduler_address before giving up.
+  connect_timeout_s: 10.0
   # LocalCluster worker processes; 0 = sized to the machine (cores, and memory / 3 GB).
   n_workers: 0
   # Tasks a LocalCluster worker runs at once.
@@ -141,8 +143,12 @@ cluster:
   adapt_max: null
   # Memory limit per LocalCluster worker ("auto", "4GB", ...).
   memory_limit: auto
-  # Where the LocalCluster serves its dashboard (":0" = any free port); null = no dashboard.
-  dashboard_address: ":8787"
+  # Interface the LocalCluster's scheduler and workers listen on ("0.0.0.0" opens them to the
+  # network).
+  host: 127.0.0.1
+  # Where the LocalCluster serves its dashboard (":0" = any free port on `host`; "0.0.0.0:8787"
+  # opens it to the network); null = no dashboard.
+  dashboard_address: "127.0.0.1:8787"
   # Inference tasks ask for the Dask resource GPU=1 (workers started with --resources GPU=1).
   use_gpu: false
   # Views per infer task: a worker reads the task's next view while it infers the current one

@@ -176,6 +176,8 @@ class ClusterSection:
     scheduler_address: str | None = None
     """Connect to this Dask scheduler (tcp://host:8786); None = start a LocalCluster;
     "synchronous" = run every task in this process, one after another (debugging)."""
+    connect_timeout_s: float = 10.0
+    """How long to wait for the scheduler at ``scheduler_address`` before giving up."""
     n_workers: int = 0
     """LocalCluster worker processes; 0 = sized to the machine (cores, and memory / 3 GB)."""
     threads_per_worker: int = 1
@@ -186,8 +188,12 @@ class ClusterSection:
     """Upper worker count of adaptive scaling."""
     memory_limit: str = "auto"
     """Memory limit per LocalCluster worker (Dask syntax: "auto", "4GB", ...)."""
-    dashboard_address: str | None = ":8787"
-    """Where the LocalCluster serves its dashboard (":0" = any free port); None = none."""
+    host: str = "127.0.0.1"
+    """Interface the LocalCluster's scheduler and workers listen on (another host's address or
+    "0.0.0.0" opens them to the network)."""
+    dashboard_address: str | None = "127.0.0.1:8787"
+    """Where the LocalCluster serves its dashboard (a bare ":PORT" binds ``host``, ":0" any free
+    port there; "0.0.0.0:8787" opens it to the network); None = no dashboard."""
     use_gpu: bool = False
     """Inference tasks ask for the Dask resource GPU=1 (workers started with --resources GPU=1)."""
     infer_views_per_task: int = 2
@@ -210,6 +216,8 @@ class ClusterSection:
         if (self.adapt_min is None) != (self.adapt_max is None):
             raise ValueError("cluster.adapt_min and cluster.adapt_max go together "
                              f"(got {self.adapt_min!r} and {self.adapt_max!r})")
+        if not self.connect_timeout_s > 0:
+            raise ValueError(f"cluster.connect_timeout_s must be > 0, got {self.connect_timeout_s}")
         if self.adapt_min is not None and not 0 <= self.adapt_min <= self.adapt_max:
             raise ValueError(f"cluster: need 0 <= adapt_min <= adapt_max, got "
                              f"{self.adapt_min}:{self.adapt_max}")

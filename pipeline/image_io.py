@@ -6,6 +6,11 @@ pixel centres. ``View.transform`` (``pipeline/sizing.py``) is applied here: resi
 nearest neighbour on the same pixel-centre grid (source pixel ``floor((x + 0.5) / sx)``); 0 marks
 an invalid depth, and non-finite or negative values read as 0. EXIF orientation is ignored, as
 camera calibrations refer to the stored pixel grid.
+
+Images are decoded whole and checked: a truncated or corrupt file (libjpeg's "premature end",
+a PNG cut short) is an error naming the file, never a half-grey image. Every 8-bit or 16-bit
+grayscale, RGB, RGBA or palette image works: it becomes 8-bit RGB (16 bits keep their high
+byte, alpha is ignored, gray is replicated).
 """
 
 from __future__ import annotations
@@ -19,8 +24,6 @@ from PIL import Image
 
 from pipeline.io.pfm import read_pfm
 from pipeline.scene import ImageTransform, View
-
-_READ_FLAGS = cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION
 
 
 def image_size(path: str | os.PathLike) -> tuple[int, int]:
@@ -41,24 +44,50 @@ def _crop(array: np.ndarray, transform: ImageTransform) -> np.ndarray:
     return array[oy:oy + h, ox:ox + w]
 
 
+def decode_rgb(path: str | os.PathLike) -> np.ndarray:
+    """The whole image file as (H, W, 3) uint8 RGB; ValueError naming the file when it is
+    missing, not an image, truncated or corrupt, or of an unsupported pixel type."""
+    try:
+        with Image.open(path) as img:
+            img.load()                   # decodes everything: truncation is an error here
+            mode, pixels = img.mode, np.array(img)
+            if mode == "P":
+                pixels = np.asarray(img.convert("RGB"))
+            elif mode == "CMYK":
+                pixels = np.asarray(img.convert("RGB"))
+    except FileNotFoundError:
+        raise ValueError(f"{path}: image file does not exist") from None
+    except (OSError, ValueError, SyntaxError) as exc:   # PIL's errors for truncated/corrupt data
+        raise ValueError(f"{path}: the image is truncated or corrupt ({exc}); expected a "
+                         "complete JPEG or PNG file") from exc
+    if pixels.dtype == np.uint16 or mode.startswith("I;16"):
+        pixels = (pixels.astype(np.uint16) >> 8).astype(np.uint8)
+    if pixels.dtype != np.uint8 or pixels.ndim not in (2, 3):
+        raise ValueError(f"{path}: pixel type {mode} is not supported; expected 8- or 16-bit "
+                         "gray, RGB or RGBA")
+    if pixels.ndim == 2:
+        pixels = np.repeat(pixels[..., None], 3, axis=2)
+    elif pixels.shape[2] in (2, 4):      # gray + alpha, RGB + alpha
+        pixels = pixels[..., :1].repeat(3, axis=2) if pixels.shape[2] == 2 else pixels[..., :3]
+    return np.ascontiguousarray(pixels)
+
+
 def read_image(view: View) -> np.ndarray:
     """The view's image as (view.height, view.width, 3) uint8 RGB, transform applied."""
     path = Path(view.image_path)
-    bgr = cv2.imread(str(path), _READ_FLAGS)
-    if bgr is None:
-        raise ValueError(f"{path}: cannot read image (missing, unreadable or not an image)")
+    rgb = decode_rgb(path)
     expected = _expected_source_size(view)
-    if (bgr.shape[1], bgr.shape[0]) != expected:
-        raise ValueError(f"{path}: image is {bgr.shape[1]}x{bgr.shape[0]} px, the camera of view "
+    if (rgb.shape[1], rgb.shape[0]) != expected:
+        raise ValueError(f"{path}: image is {rgb.shape[1]}x{rgb.shape[0]} px, the camera of view "
                          f"{view.name} expects {expected[0]}x{expected[1]}")
     t = view.transform
     if t is not None and not t.is_identity:
         if t.resized_size != t.source_size:
             shrink = t.resized_size[0] * t.resized_size[1] < t.source_size[0] * t.source_size[1]
-            bgr = cv2.resize(bgr, t.resized_size,
+            rgb = cv2.resize(rgb, t.resized_size,
                              interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
-        bgr = _crop(bgr, t)
-    return np.ascontiguousarray(bgr[..., ::-1])
+        rgb = _crop(rgb, t)
+    return np.ascontiguousarray(rgb)
 
 
 def read_depth_gt(view: View) -> np.ndarray | None:

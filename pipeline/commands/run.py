@@ -32,6 +32,20 @@ def parse_adapt(text: str) -> tuple[int, int]:
     return low, high
 
 
+def positive_int(flag: str):
+    """argparse type: an integer >= 1 for ``flag``."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{flag} expects a whole number, got {text!r}")
+        if value < 1:
+            raise argparse.ArgumentTypeError(
+                f"{flag} must be >= 1, got {value} (leave {flag} out to size it to the machine)")
+        return value
+    return parse
+
+
 def cluster_overrides(args: argparse.Namespace) -> list[str]:
     """``--set`` strings for the cluster flags given on the command line."""
     out = []
@@ -95,9 +109,10 @@ def register(subparsers) -> None:
                         help="run config YAML (defaults: configs/pipeline_default.yaml)")
     parser.add_argument("--set", action="append", metavar="KEY=VALUE",
                         help="override a config value, e.g. model.estimator=planesweep")
-    parser.add_argument("--workers", type=int, metavar="N",
+    parser.add_argument("--workers", type=positive_int("--workers"), metavar="N",
                         help="LocalCluster worker processes (default: sized to the machine)")
-    parser.add_argument("--threads-per-worker", type=int, metavar="T",
+    parser.add_argument("--threads-per-worker", type=positive_int("--threads-per-worker"),
+                        metavar="T",
                         help="tasks each LocalCluster worker runs at once (default 1)")
     parser.add_argument("--scheduler", metavar="ADDRESS",
                         help="use this Dask scheduler (tcp://host:8786) instead of a LocalCluster; "

@@ -57,11 +57,17 @@ def read_cam_file(path: str | os.PathLike) -> MVSNetCam:
             raise ValueError(f"{path}: field '{field}' must be {rows} lines of {cols} numbers") from exc
         if out.shape != (rows, cols):
             raise ValueError(f"{path}: field '{field}' must be {rows}x{cols}, got {out.shape}")
+        bad = np.argwhere(~np.isfinite(out))
+        if len(bad):
+            r, c = bad[0]
+            raise ValueError(f"{path} line {start + r + 1}: field '{field}' holds {out[r, c]}; "
+                             "expected finite numbers")
         return out
 
     ext_at, int_at = find("extrinsic"), find("intrinsic")
     cam_from_world = matrix(ext_at + 1, 4, 4, "extrinsic")
     K = matrix(int_at + 1, 3, 3, "intrinsic")
+    check_camera(K, cam_from_world, f"{path}", extrinsic_line=ext_at + 2, intrinsic_line=int_at + 2)
     depth_line = next((ln for ln in lines[int_at + 4:] if ln), "")
     try:
         numbers = [float(v) for v in depth_line.split()]
@@ -73,12 +79,39 @@ def read_cam_file(path: str | os.PathLike) -> MVSNetCam:
     if len(numbers) < 2 or len(numbers) > 4:
         raise ValueError(f"{path}: depth line {depth_line!r} must hold 2-4 numbers "
                          "(DEPTH_MIN DEPTH_INTERVAL [DEPTH_NUM [DEPTH_MAX]])")
+    if not all(np.isfinite(numbers)):
+        raise ValueError(f"{path}: depth line {depth_line!r} holds a non-finite number")
     depth_min, interval = numbers[0], numbers[1]
     depth_num = int(round(numbers[2])) if len(numbers) >= 3 else DEFAULT_DEPTH_NUM
     depth_max = numbers[3] if len(numbers) == 4 else depth_min + interval * (depth_num - 1)
     if not (depth_max > depth_min > 0):
         raise ValueError(f"{path}: depth range [{depth_min}, {depth_max}] must satisfy 0 < min < max")
     return MVSNetCam(cam_from_world, K, depth_min, interval, depth_num, depth_max)
+
+
+def check_camera(K: np.ndarray, cam_from_world: np.ndarray, where: str,
+                 extrinsic_line: int | None = None, intrinsic_line: int | None = None) -> None:
+    """ValueError naming ``where`` (and the line) unless K is a pinhole intrinsic matrix with
+    positive focal lengths and cam_from_world a rigid transform (rotation, translation, last row
+    0 0 0 1). Finite values are assumed (checked by the readers)."""
+    ext = f"{where} line {extrinsic_line}" if extrinsic_line else where
+    intr = f"{where} line {intrinsic_line}" if intrinsic_line else where
+    if not np.allclose(cam_from_world[3], [0, 0, 0, 1]):
+        raise ValueError(f"{ext}: extrinsic's last row is {cam_from_world[3].tolist()}; expected "
+                         "0 0 0 1 (a 4x4 world-to-camera transform)")
+    R = cam_from_world[:3, :3]
+    error = float(np.abs(R.T @ R - np.eye(3)).max())
+    if error > 1e-3 or np.linalg.det(R) < 0:
+        raise ValueError(f"{ext}: extrinsic's rotation is not a rotation matrix (|R^T R - I| = "
+                         f"{error:.3g}, det {np.linalg.det(R):.3g}); expected an orthonormal 3x3 "
+                         "block with determinant +1")
+    fx, fy = K[0, 0], K[1, 1]
+    if not (fx > 0 and fy > 0):
+        raise ValueError(f"{intr}: intrinsic's focal lengths are fx = {fx:g}, fy = {fy:g}; "
+                         "expected both > 0 (pixels)")
+    if not np.allclose(K[2], [0, 0, 1]) or K[1, 0] != 0:
+        raise ValueError(f"{intr}: intrinsic's rows are {K.tolist()}; expected "
+                         "[[fx, s, cx], [0, fy, cy], [0, 0, 1]]")
 
 
 def write_cam_file(path: str | os.PathLike, cam_from_world: np.ndarray, K: np.ndarray,
@@ -94,22 +127,45 @@ def write_cam_file(path: str | os.PathLike, cam_from_world: np.ndarray, K: np.nd
 
 
 def read_pair_file(path: str | os.PathLike) -> dict[int, list[tuple[int, float]]]:
-    """Parse ``pair.txt`` into {ref view id: [(src view id, score), ...] best first}."""
+    """Parse ``pair.txt`` into {ref view id: [(src view id, score), ...] best first}.
+
+    ValueError naming the entry for a view listed twice, a view listing itself or a source
+    twice, or a non-finite score."""
     path = Path(path)
     tokens = path.read_text().split()
+    entries = []
     try:
         count = int(tokens[0])
-        pos, out = 1, {}
+        pos = 1
         for _ in range(count):
             ref, n = int(tokens[pos]), int(tokens[pos + 1])
             pos += 2
             pairs = [(int(tokens[pos + 2 * k]), float(tokens[pos + 2 * k + 1])) for k in range(n)]
             pos += 2 * n
-            out[ref] = pairs
+            entries.append((ref, pairs))
     except (IndexError, ValueError) as exc:
         raise ValueError(f"{path}: malformed pair file (expected a view count, then per view "
                          "'REF' and 'N SRC SCORE ...' lines)") from exc
+    out = {}
+    for ref, pairs in entries:
+        _check_pair_entry(path, ref, pairs, out)
+        out[ref] = pairs
     return out
+
+
+def _check_pair_entry(path: Path, ref: int, pairs: list[tuple[int, float]], earlier: dict) -> None:
+    if ref in earlier:
+        raise ValueError(f"{path}: view {ref} has two entries; expected one per view")
+    sources = [s for s, _ in pairs]
+    if ref in sources:
+        raise ValueError(f"{path}: the entry of view {ref} lists view {ref} itself as a source; "
+                         "expected other views")
+    twice = sorted({s for s in sources if sources.count(s) > 1})
+    if twice:
+        raise ValueError(f"{path}: the entry of view {ref} lists source view {twice[0]} twice; "
+                         "expected each source once")
+    if not all(np.isfinite([score for _, score in pairs])):
+        raise ValueError(f"{path}: the entry of view {ref} has a non-finite score")
 
 
 def write_pair_file(path: str | os.PathLike, pairs: dict[int, list[tuple[int, float]]]) -> None:

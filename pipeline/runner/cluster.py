@@ -85,6 +85,33 @@ def local_sizing(cluster: ClusterSection, torch_threads: int, cpus: int | None =
     return LocalSizing(int(workers), cluster.threads_per_worker, int(threads))
 
 
+def dashboard_address(cluster: ClusterSection) -> str | None:
+    """The dashboard's address with an explicit host: a bare ":PORT" means the cluster's host
+    (127.0.0.1 by default), not every interface as it would for Dask."""
+    address = cluster.dashboard_address
+    if address and address.startswith(":"):
+        return f"{cluster.host}{address}"
+    return address
+
+
+@contextlib.contextmanager
+def connect(cluster: ClusterSection):
+    """A Client of the scheduler at ``cluster.scheduler_address``; ValueError within
+    ``connect_timeout_s`` when none answers there."""
+    from distributed import Client
+
+    address = cluster.scheduler_address
+    try:
+        client = Client(address, timeout=cluster.connect_timeout_s)
+    except (OSError, TimeoutError) as exc:
+        raise ValueError(f"--scheduler {address}: no Dask scheduler answered within "
+                         f"{cluster.connect_timeout_s:g} s ({type(exc).__name__}); check the address "
+                         "and port, and that `dask scheduler` runs there and is reachable "
+                         "(cluster.connect_timeout_s sets the wait)") from exc
+    with client:
+        yield client
+
+
 @contextlib.contextmanager
 def open_client(cluster: ClusterSection, torch_threads: int) -> Iterator[object | None]:
     """A ``distributed.Client`` for the configured cluster (None for ``synchronous``).
@@ -105,7 +132,7 @@ def open_client(cluster: ClusterSection, torch_threads: int) -> Iterator[object 
         if cluster.adapt_min is not None:
             raise ValueError("--adapt scales a LocalCluster; with --scheduler, scale the external "
                              "cluster itself (dask-jobqueue / dask-kubernetes adapt())")
-        with Client(cluster.scheduler_address) as client:
+        with connect(cluster) as client:
             client.register_plugin(WorkerSetup(torch_threads, workers_per_host(client)))
             yield client
         return
@@ -113,8 +140,8 @@ def open_client(cluster: ClusterSection, torch_threads: int) -> Iterator[object 
     extra = {"resources": {"GPU": 1}} if cluster.use_gpu else {}
     start = cluster.adapt_min if cluster.adapt_min is not None else sizing.n_workers
     with LocalCluster(n_workers=start, threads_per_worker=sizing.threads_per_worker,
-                      processes=True, memory_limit=cluster.memory_limit,
-                      dashboard_address=cluster.dashboard_address, **extra) as local:
+                      processes=True, memory_limit=cluster.memory_limit, host=cluster.host,
+                      dashboard_address=dashboard_address(cluster), **extra) as local:
         if cluster.adapt_min is not None:
             local.adapt(minimum=cluster.adapt_min, maximum=cluster.adapt_max)
         with Client(local) as client:

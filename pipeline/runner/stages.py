@@ -231,7 +231,8 @@ def make_tile_plan(ctx: RunContext, store: RunStore) -> TilePlan:
     if not with_points.any():
         return TilePlan(None, (), tuple(views), 0)
     frame = GroundFrame.from_dict(ctx.ground_frame)
-    grid = plan_tile_grid(frame, ctx.config.tile.tiling(), bounds, counts)
+    # views whose filter kept no point have no bounds (NaN): they shape no tile
+    grid = plan_tile_grid(frame, ctx.config.tile.tiling(), bounds[with_points], counts[with_points])
     bounds = np.where(with_points[:, None], bounds, np.nan)
     assignment = assign_views_to_tiles(grid, bounds)
     tiles = []

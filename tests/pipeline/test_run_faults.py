@@ -95,14 +95,14 @@ def test_unreadable_image_is_recorded_and_the_rest_completes(run_scene, referenc
     failures = {(f.stage, f.key): f for f in store.failures()}
     assert set(failures) == {(stage, v) for stage in ("infer", "filter") for v in broken}
     for v in broken:
-        assert "00000005.jpg: cannot read image" in failures[("infer", v)].error
+        assert "00000005.jpg: the image is truncated or corrupt" in failures[("infer", v)].error
         assert failures[("infer", v)].label == f"{v:08d}"
     assert store.done_keys("infer") == sorted(set(range(8)) - broken)
     assert store.is_done("merge", "run") and (out / "merged.ply").stat().st_size > 1000
 
     assert main(["status", str(out)]) == 3
     status = capsys.readouterr().out
-    assert "infer 00000005: ValueError" in status and "cannot read image" in status
+    assert "infer 00000005: ValueError" in status and "truncated or corrupt" in status
 
     image.write_bytes(good)   # fixed: the rerun retries the view and completes
     assert main(["run", str(scene), str(out), *run_args()]) == 0
