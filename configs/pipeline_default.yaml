@@ -133,6 +133,11 @@ cluster:
   scheduler_address: null
   # Seconds to wait for the scheduler at scheduler_address before giving up.
   connect_timeout_s: 10.0
+  # A tls:// scheduler (Dask's mutual TLS): PEM files of the CA that signed the scheduler's
+  # certificate, of this client's certificate and of its key.
+  tls_ca_file: null
+  tls_cert_file: null
+  tls_key_file: null
   # LocalCluster worker processes; 0 = sized to the machine (cores, and memory / 3 GB).
   n_workers: 0
   # Tasks a LocalCluster worker runs at once.

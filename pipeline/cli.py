@@ -4,7 +4,8 @@ Errors end in one line on stderr, never a traceback unless ``--debug`` is given:
 - exit 2: usage, config and input errors (a file, field or flag named, with what was found
   and what was expected): ValueError, KeyError, FileNotFoundError and the OSErrors of paths
   (not a directory, permission denied...);
-- exit 1: anything else (a crash), with its type and message.
+- exit 1: anything else (a crash), with its type and message; errors that carry an
+  ``exit_status`` (a lost scheduler: the run stopped, resumable) end in "stopped: <message>".
 Commands return their own status otherwise (``d2hc run``: 0 complete, 3 incomplete).
 """
 
@@ -49,6 +50,9 @@ def main(argv: list[str] | None = None) -> int:
         _report(args, "error", exc if not isinstance(exc, KeyError) else exc.args[0])
         return EXIT_USAGE
     except Exception as exc:
+        if hasattr(exc, "exit_status"):                     # stopped from outside, resumable
+            _report(args, "stopped", exc)
+            return int(exc.exit_status)
         _report(args, "crashed", f"{type(exc).__name__}: {exc}")
         if not args.debug:
             print(f"d2hc {args.command}: (run with --debug for the traceback)", file=sys.stderr)

@@ -169,6 +169,9 @@ class MergeSection:
                              f"got {self.file_name!r}")
 
 
+TLS_FIELDS = ("tls_ca_file", "tls_cert_file", "tls_key_file")
+
+
 @dataclass(frozen=True)
 class ClusterSection:
     """Where and how the tasks run; never changes a result, so never fingerprinted."""
@@ -178,6 +181,12 @@ class ClusterSection:
     "synchronous" = run every task in this process, one after another (debugging)."""
     connect_timeout_s: float = 10.0
     """How long to wait for the scheduler at ``scheduler_address`` before giving up."""
+    tls_ca_file: str | None = None
+    """A ``tls://`` scheduler: PEM file of the CA that signed the scheduler's certificate."""
+    tls_cert_file: str | None = None
+    """A ``tls://`` scheduler: this client's PEM certificate (Dask's TLS is mutual)."""
+    tls_key_file: str | None = None
+    """A ``tls://`` scheduler: the private key of ``tls_cert_file`` (PEM)."""
     n_workers: int = 0
     """LocalCluster worker processes; 0 = sized to the machine (cores, and memory / 3 GB)."""
     threads_per_worker: int = 1
@@ -218,6 +227,17 @@ class ClusterSection:
                              f"(got {self.adapt_min!r} and {self.adapt_max!r})")
         if not self.connect_timeout_s > 0:
             raise ValueError(f"cluster.connect_timeout_s must be > 0, got {self.connect_timeout_s}")
+        tls = {name: getattr(self, name) for name in TLS_FIELDS}
+        if (self.scheduler_address or "").startswith("tls://"):
+            missing = [name for name, value in tls.items() if not value]
+            if missing:
+                raise ValueError(f"--scheduler {self.scheduler_address} needs cluster."
+                                 f"{', cluster.'.join(missing)} (PEM files: the CA, this client's "
+                                 "certificate and its key)")
+        elif any(tls.values()):
+            raise ValueError(f"cluster.{next(n for n, v in tls.items() if v)} is set but the "
+                             f"scheduler address is {self.scheduler_address!r}; expected a "
+                             "tls://HOST:PORT address")
         if self.adapt_min is not None and not 0 <= self.adapt_min <= self.adapt_max:
             raise ValueError(f"cluster: need 0 <= adapt_min <= adapt_max, got "
                              f"{self.adapt_min}:{self.adapt_max}")

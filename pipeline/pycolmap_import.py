@@ -4,7 +4,8 @@ Importing pycolmap installs glog's failure-signal handler, SIGTERM included. On 
 handler prints a stack trace and then, measured here, hangs instead of exiting: ``kill PID`` of
 a ``d2hc train`` run (or of any process that read a COLMAP model) left it alive, holding its
 memory, until SIGKILL. The SIGTERM disposition from before the import is put back; glog keeps
-reporting real crashes (SIGSEGV, SIGABRT, ...). Import pycolmap through this module.
+reporting real crashes (SIGSEGV, SIGABRT, ...). glog's INFO messages are silenced. Import
+pycolmap through this module.
 """
 
 from __future__ import annotations
@@ -27,5 +28,8 @@ def _restore_sigterm(before) -> None:
 
 
 _restore_sigterm(_before)
+# glog's INFO lines (the undistorter prints one per image) would land in the middle of d2hc's
+# own output; warnings and errors still show.
+pycolmap.logging.minloglevel = int(pycolmap.logging.Level.WARNING)
 
 __all__ = ["pycolmap"]

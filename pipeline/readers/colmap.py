@@ -48,11 +48,91 @@ def find_colmap_model(root: Path) -> tuple[Path, Path | None] | None:
     return model_dir, next((d for d in image_dirs if d.is_dir()), None)
 
 
+class DistortedModelError(ValueError):
+    """A COLMAP model with lens distortion read without a folder to undistort it into."""
+
+    def __init__(self, model_dir: Path, distorted: list[tuple[int, str]], message: str):
+        super().__init__(message)
+        self.model_dir, self.distorted = model_dir, distorted
+
+
 def _load(model_dir: Path) -> pycolmap.Reconstruction:
     try:
-        return pycolmap.Reconstruction(str(model_dir))
+        rec = pycolmap.Reconstruction(str(model_dir))
     except (ValueError, RuntimeError) as exc:
+        _check_camera_models(model_dir)
         raise ValueError(f"{model_dir}: cannot read the COLMAP model ({exc})") from exc
+    if all((model_dir / f"{part}{ext}").is_file() for part in ("cameras", "images")
+           for ext in (".bin", ".txt")):
+        _check_bin_and_txt_agree(model_dir, rec)
+    return rec
+
+
+def _check_camera_models(model_dir: Path) -> None:
+    """Name the line of cameras.txt whose camera model COLMAP does not know, if there is one."""
+    path = model_dir / "cameras.txt"
+    if (model_dir / "cameras.bin").is_file() or not path.is_file():
+        return
+    known = [m for m in pycolmap.CameraModelId.__members__ if m != "INVALID"]
+    for number, line in enumerate(path.read_text(errors="replace").splitlines(), 1):
+        fields = line.split()
+        if fields and not line.startswith("#") and len(fields) > 1 and fields[1] not in known:
+            raise ValueError(f"{path} line {number}: camera model {fields[1]!r} is not a COLMAP "
+                             f"camera model; expected one of {', '.join(known)}")
+
+
+def _check_bin_and_txt_agree(model_dir: Path, binary: pycolmap.Reconstruction) -> None:
+    """A folder with both a .bin and a .txt model: refuse it unless they hold the same images
+    and poses (pycolmap reads the .bin; a stale .txt beside it would mislead whoever reads it)."""
+    text = pycolmap.Reconstruction()
+    try:
+        text.read_text(str(model_dir))
+    except (ValueError, RuntimeError) as exc:
+        raise ValueError(f"{model_dir}: holds a .bin and a .txt model, and the .txt one cannot be "
+                         f"read ({exc}); keep one of them") from exc
+
+    def poses(rec):
+        return {img.name: img.cam_from_world().matrix() for img in rec.images.values()
+                if img.has_pose}
+
+    def cameras(rec):
+        return {i: (c.model.name, c.width, c.height, np.asarray(c.params))
+                for i, c in rec.cameras.items()}
+
+    a, b = poses(binary), poses(text)
+    differ = sorted(set(a) ^ set(b)) or sorted(n for n in a if not np.allclose(a[n], b[n],
+                                                                             atol=1e-6))
+    if differ:
+        raise ValueError(f"{model_dir}: the .bin and .txt models disagree ({len(a)} and {len(b)} "
+                         f"registered images; first difference: image {differ[0]!r}); keep the one "
+                         "that is current and remove the other")
+    ca, cb = cameras(binary), cameras(text)
+    differ = sorted(set(ca) ^ set(cb)) or sorted(
+        i for i in ca if ca[i][:3] != cb[i][:3] or not np.allclose(ca[i][3], cb[i][3], atol=1e-6))
+    if differ:
+        def show(cams, i):
+            if i not in cams:
+                return "absent"
+            model, w, h, params = cams[i]
+            return f"{model} {w}x{h} ({', '.join(f'{p:g}' for p in params)})"
+
+        i = differ[0]
+        raise ValueError(f"{model_dir}: the .bin and .txt models disagree on camera {i} "
+                         f"(cameras.bin: {show(ca, i)}, cameras.txt: {show(cb, i)}); keep the one "
+                         "that is current and remove the other")
+
+
+def _check_image_names(model_dir: Path, image_dir: Path, names: list[str]) -> None:
+    """Every registered image is a file inside ``image_dir``: no absolute names, no '..'."""
+    for name in names:
+        parts = PurePosixPath(name).parts
+        if PurePosixPath(name).is_absolute() or ".." in parts or "\\" in name or "\x00" in name:
+            raise ValueError(f"{model_dir}: image name {name!r} points outside the image folder "
+                             f"{image_dir}; expected a path relative to it")
+    missing = [n for n in names if not (image_dir / n).is_file()]
+    if missing:
+        raise ValueError(f"{image_dir}: {len(missing)} registered image(s) of {model_dir} are not "
+                         f"there, e.g. {missing[0]!r}; expected every image of the model")
 
 
 def _undistort(model_dir: Path, image_dir: Path, work_dir: Path) -> tuple[Path, Path]:
@@ -106,14 +186,24 @@ def read_colmap(root: str | Path, work_dir: str | Path | None = None,
         raise ValueError(f"{model_dir}: COLMAP model found but no images/ folder in it, "
                          f"in {root} or beside the model")
     rec = _load(model_dir)
+    flat = sorted((cam_id, cam.model.name) for cam_id, cam in rec.cameras.items()
+                  if not cam.is_perspective())
+    if flat:
+        raise ValueError(f"{model_dir}: camera {flat[0][0]} is {flat[0][1]}, not a perspective "
+                         "camera, and cannot be undistorted to a pinhole one; expected PINHOLE, "
+                         "SIMPLE_PINHOLE or a lens model COLMAP undistorts (OPENCV, RADIAL, "
+                         "OPENCV_FISHEYE, ...)")
     distorted = sorted((cam_id, cam.model.name) for cam_id, cam in rec.cameras.items()
                        if cam.model.name not in PINHOLE_MODELS)
+    _check_image_names(model_dir, image_dir,
+                       [img.name for img in rec.images.values() if img.has_pose])
     if distorted:
         if work_dir is None:
             listed = ", ".join(f"{i} ({m})" for i, m in distorted[:5])
-            raise ValueError(f"{model_dir}: camera(s) {listed} have lens distortion; MVS needs "
-                             "undistorted images: pass work_dir (CLI: --work-dir DIR), where "
-                             "undistorted images and model will be written")
+            raise DistortedModelError(
+                model_dir, distorted, f"{model_dir}: camera(s) {listed} have lens distortion; MVS "
+                "needs undistorted images: pass work_dir (CLI: --work-dir DIR), where undistorted "
+                "images and model will be written")
         model_dir, image_dir = _undistort(model_dir, image_dir, Path(work_dir))
         rec = _load(model_dir)
 

@@ -89,6 +89,10 @@ def _view_names(root: Path, ids: list[int], images: dict[int, Path]) -> dict[int
             raise ValueError(f"{names_path}: expected a JSON object {{image stem: view name}}") \
                 from exc
         names.update({i: str(recorded[images[i].stem]) for i in ids if images[i].stem in recorded})
+        for name in names.values():
+            if not name or name in (".", "..") or any(c in name for c in "/\\\x00"):
+                raise ValueError(f"{names_path}: view name {name!r} is not a plain file name "
+                                 "(views name output files); expected no '/', '\\' or '..'")
     if len(set(names.values())) != len(names):
         raise ValueError(f"{names_path}: view names must be unique")
     return names

@@ -11,12 +11,14 @@ from __future__ import annotations
 import contextlib
 import importlib.util
 import logging
+import os
 from collections.abc import Iterator
 from dataclasses import dataclass
 
 from distributed.diagnostics.plugin import WorkerPlugin
 
-from pipeline.config import ClusterSection
+from pipeline.config import TLS_FIELDS, ClusterSection
+from pipeline.runner.execute import SchedulerLost
 
 log = logging.getLogger(__name__)
 
@@ -94,6 +96,30 @@ def dashboard_address(cluster: ClusterSection) -> str | None:
     return address
 
 
+def tls_security(cluster: ClusterSection):
+    """``distributed.Security`` for a ``tls://`` scheduler (None for any other address);
+    ValueError naming the field whose PEM file is missing or unreadable."""
+    import ssl
+
+    from distributed import Security
+
+    if not (cluster.scheduler_address or "").startswith("tls://"):
+        return None
+    files = {name: getattr(cluster, name) for name in TLS_FIELDS}
+    for name, path in files.items():
+        if not os.path.isfile(path):
+            raise ValueError(f"cluster.{name}: {path} is not a file; expected a PEM file")
+    try:
+        context = ssl.create_default_context(cafile=files["tls_ca_file"])
+        context.load_cert_chain(files["tls_cert_file"], files["tls_key_file"])
+    except (ssl.SSLError, ValueError) as exc:
+        raise ValueError(f"cluster.tls_ca_file / tls_cert_file / tls_key_file "
+                         f"({', '.join(files.values())}): not a usable CA, certificate and key "
+                         f"({exc})") from exc
+    return Security(tls_ca_file=files["tls_ca_file"], tls_client_cert=files["tls_cert_file"],
+                    tls_client_key=files["tls_key_file"], require_encryption=True)
+
+
 @contextlib.contextmanager
 def connect(cluster: ClusterSection):
     """A Client of the scheduler at ``cluster.scheduler_address``; ValueError within
@@ -101,15 +127,22 @@ def connect(cluster: ClusterSection):
     from distributed import Client
 
     address = cluster.scheduler_address
+    security = tls_security(cluster)
     try:
-        client = Client(address, timeout=cluster.connect_timeout_s)
+        client = Client(address, timeout=cluster.connect_timeout_s, security=security)
     except (OSError, TimeoutError) as exc:
+        hint = ("; with TLS also that cluster.tls_ca_file signed the scheduler's certificate and "
+                "the scheduler's CA signed cluster.tls_cert_file" if security else "")
         raise ValueError(f"--scheduler {address}: no Dask scheduler answered within "
                          f"{cluster.connect_timeout_s:g} s ({type(exc).__name__}); check the address "
-                         "and port, and that `dask scheduler` runs there and is reachable "
-                         "(cluster.connect_timeout_s sets the wait)") from exc
+                         "and port, and that `dask scheduler` runs there and is reachable"
+                         f"{hint} (cluster.connect_timeout_s sets the wait)") from exc
     with client:
-        yield client
+        try:
+            yield client
+        except SchedulerLost:       # closing cancels the client's reconnect, which it logs
+            logging.getLogger("distributed.client").setLevel(logging.CRITICAL)
+            raise
 
 
 @contextlib.contextmanager

@@ -23,6 +23,13 @@ class DependencyFailed(RuntimeError):
     """A task was not run because a task it waits for failed."""
 
 
+class SchedulerLost(RuntimeError):
+    """The Dask scheduler went away mid-run (its futures came back cancelled). Not a failure of
+    any view: nothing is recorded against the keys, and the run resumes where it stopped."""
+
+    exit_status = 1
+
+
 @dataclass(frozen=True)
 class Outcome:
     """What became of one task; ``finished`` is the driver's clock (epoch seconds)."""
@@ -106,6 +113,11 @@ def run_on_dask(client, tasks: Sequence[Task], progress: Progress | None = None,
     try:
         for future in as_completed(list(futures.values())):
             task = task_of[future.key]
+            if future.status == "cancelled":
+                raise SchedulerLost(
+                    f"lost the Dask scheduler {_address(client)}: task {task.key} came back "
+                    f"cancelled (client {client.status}); the finished work in OUT is kept, run "
+                    "the same command again to resume once a scheduler is up")
             if future.status == "finished":
                 outcomes.append(Outcome(task, future.result(), None, time.time()))
             else:
@@ -117,8 +129,18 @@ def run_on_dask(client, tasks: Sequence[Task], progress: Progress | None = None,
                                         time.time()))
             progress.advance(task.stage, len(task.items))
     except BaseException:
-        client.cancel(list(futures.values()))
+        try:
+            client.cancel(list(futures.values()))
+        except Exception:          # a client whose scheduler is gone cannot cancel
+            log.debug("could not cancel the remaining tasks", exc_info=True)
         raise
     finally:
         futures.clear()
     return outcomes
+
+
+def _address(client) -> str:
+    try:
+        return client.scheduler.address
+    except AttributeError:
+        return "(unknown address)"
