@@ -133,10 +133,11 @@ cluster:
   scheduler_address: null
   # Seconds to wait for the scheduler at scheduler_address before giving up.
   connect_timeout_s: 10.0
-  # A tls:// scheduler (Dask's mutual TLS): PEM files of the CA that signed the scheduler's
-  # certificate, of this client's certificate and of its key.
+  # A tls:// scheduler (Dask's TLS is mutual): PEM file of the CA that signed its certificate,
   tls_ca_file: null
+  # this client's PEM certificate (signed by a CA the scheduler trusts),
   tls_cert_file: null
+  # and the private key of that certificate (PEM).
   tls_key_file: null
   # LocalCluster worker processes; 0 = sized to the machine (cores, and memory / 3 GB).
   n_workers: 0

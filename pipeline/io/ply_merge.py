@@ -1,11 +1,15 @@
-"""Streaming concatenation of binary PLY point clouds with one layout (the merge stage).
+"""Streaming merge of binary PLY point clouds with one layout (the merge stage).
 
 Only the header of each input is parsed; vertex bodies are copied in blocks, so merging needs
-a few megabytes of memory whatever the total size. Inputs are what ``pipeline.io.ply.write_ply``
+a bounded amount of memory whatever the total size. Inputs are what ``pipeline.io.ply.write_ply``
 writes: ``format binary_little_endian 1.0``, one ``vertex`` element of scalar properties.
 Inputs with vertices must have the same properties in the same order; inputs with none are
 skipped (their header may list the properties in another order). The output is written to a
 temporary file next to it and renamed into place.
+
+Without keys the inputs are concatenated in order. With keys (one int64 per vertex, ascending
+within each input, unique over all of them) the output holds every vertex in key order: a
+k-way merge, so the result does not depend on how the vertices were split among the inputs.
 """
 
 from __future__ import annotations
@@ -15,6 +19,8 @@ import shutil
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+
+import numpy as np
 
 from pipeline.io.atomic import atomic_write
 
@@ -87,29 +93,80 @@ def _header_bytes(count: int, properties: Sequence[tuple[str, str]], comment: st
 
 
 def merge_ply_files(paths: Sequence[str | os.PathLike], out_path: str | os.PathLike,
-                    comment: str = "merged by d2hc", block_bytes: int = 1 << 24) -> int:
-    """Concatenate the vertices of ``paths`` (in order) into ``out_path``; returns the count.
+                    comment: str = "merged by d2hc", block_bytes: int = 1 << 24,
+                    keys: Sequence[np.ndarray] | None = None) -> int:
+    """Merge the vertices of ``paths`` into ``out_path``; returns the count.
 
-    With no input holding vertices, the output holds none, with the first input's properties
-    (x, y, z doubles when there is no input).
+    ``keys``: None = concatenate in the order of ``paths``; else per input a (count,) int64
+    array (a memory map is fine), ascending: the output is in key order. With no input holding
+    vertices, the output holds none, with the first input's properties (x, y, z doubles when
+    there is no input).
     """
     out_path = Path(out_path)
     headers = [(Path(p), read_ply_header(p)) for p in paths]
-    filled = [(p, h) for p, h in headers if h.count > 0]
+    if keys is not None:
+        if len(keys) != len(headers):
+            raise ValueError(f"merge_ply_files: {len(keys)} key arrays for {len(headers)} files")
+        for (p, h), k in zip(headers, keys):
+            if k.shape != (h.count,):
+                raise ValueError(f"{p}: {h.count} vertices but {k.shape[0]} keys")
+    filled = [(i, p, h) for i, (p, h) in enumerate(headers) if h.count > 0]
     if filled:
-        properties = filled[0][1].properties
-        for p, h in filled[1:]:
+        properties = filled[0][2].properties
+        for _, p, h in filled[1:]:
             if h.properties != properties:
                 raise ValueError(f"{p}: properties {h.properties} differ from those of "
-                                 f"{filled[0][0]} {properties}; cannot concatenate")
+                                 f"{filled[0][1]} {properties}; cannot merge")
     else:
         properties = headers[0][1].properties if headers else (
             ("double", "x"), ("double", "y"), ("double", "z"))
-    total = sum(h.count for _, h in filled)
+    total = sum(h.count for _, _, h in filled)
     with atomic_write(out_path) as out:
         out.write(_header_bytes(total, properties, comment))
-        for p, h in filled:
-            with open(p, "rb") as f:
-                f.seek(h.body_offset)
-                shutil.copyfileobj(f, out, block_bytes)
+        if keys is None:
+            for _, p, h in filled:
+                with open(p, "rb") as f:
+                    f.seek(h.body_offset)
+                    shutil.copyfileobj(f, out, block_bytes)
+        elif filled:
+            _merge_by_key([(p, h, keys[i]) for i, p, h in filled], out, block_bytes)
     return total
+
+
+def _merge_by_key(inputs: list[tuple[Path, PlyHeader, np.ndarray]], out, block_bytes: int) -> None:
+    """Write the vertices of ``inputs`` in key order, a round at a time: each round reads a
+    window of up to ``rows`` vertices per input, takes from every window the vertices whose key
+    is at most the smallest window-last key (so the input that set it drains its window), sorts
+    them by key and writes them. Memory: about ``block_bytes`` of windows."""
+    vertex_bytes = inputs[0][1].vertex_bytes
+    rows = max(256, block_bytes // (vertex_bytes * len(inputs)))
+    row = np.dtype((np.void, vertex_bytes))
+    files = [open(p, "rb") for p, _, _ in inputs]
+    try:
+        cursor = [0] * len(inputs)
+        while True:
+            live = [i for i, (_, h, _) in enumerate(inputs) if cursor[i] < h.count]
+            if not live:
+                return
+            ends = {i: min(cursor[i] + rows, inputs[i][1].count) for i in live}
+            cut = min(int(inputs[i][2][ends[i] - 1]) for i in live)
+            picked_keys, picked_rows = [], []
+            for i in live:
+                window = np.asarray(inputs[i][2][cursor[i]:ends[i]])
+                if (np.diff(window) <= 0).any():
+                    raise ValueError(f"{inputs[i][0]}: its merge keys are not strictly "
+                                     "ascending; expected them in the order of its vertices")
+                take = int(np.searchsorted(window, cut, side="right"))
+                if take == 0:
+                    continue
+                header = inputs[i][1]
+                files[i].seek(header.body_offset + cursor[i] * vertex_bytes)
+                data = files[i].read(take * vertex_bytes)
+                picked_rows.append(np.frombuffer(data, dtype=row))
+                picked_keys.append(window[:take])
+                cursor[i] += take
+            order = np.argsort(np.concatenate(picked_keys), kind="stable")
+            out.write(np.concatenate(picked_rows)[order].tobytes())
+    finally:
+        for f in files:
+            f.close()

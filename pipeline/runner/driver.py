@@ -39,7 +39,7 @@ from pipeline.runner import cluster as clusters
 from pipeline.runner import plan as planning
 from pipeline.runner.execute import DependencyFailed, Outcome, Progress, run_in_process, run_on_dask
 from pipeline.runner.plan import RunContext, TaskReport
-from pipeline.runner.tileplan import read_tile_plan, tile_path
+from pipeline.runner.tileplan import read_tile_plan, tile_keys_path, tile_path
 from pipeline.scene import Scene
 from pipeline.store import STAGE_NAMES, FailureRecord, RunStore
 from tiling import ground_frame_from_cameras
@@ -119,13 +119,18 @@ def driver_alive(state: dict | None) -> bool:
 
 
 def _write_run_state(out: Path, state: dict) -> None:
-    """``OUT/run.json``; on a full disk only logged (the error that filled it is the one to tell)."""
+    """``OUT/run.json``; on a full disk only logged (the error that filled it is the one to tell),
+    and a state that is no longer "running" removes the old file (unlinking needs no space), so
+    that it does not go on claiming the folder for this process."""
     try:
         write_text_atomic(out / RUN_STATE_FILE, json.dumps(state, indent=1))
     except OSError as exc:
         if not is_disk_error(exc):
             raise
         log.warning("could not write %s: %s", out / RUN_STATE_FILE, exc)
+        if state.get("state") != "running":
+            with contextlib.suppress(OSError):
+                (out / RUN_STATE_FILE).unlink()
 
 
 def scene_size(scene: Scene) -> tuple[int, int]:
@@ -284,9 +289,18 @@ def _verify(phases: _Phases) -> None:
             return False
         return count == (store.done_record(stage, key) or {}).get("num_points")
 
+    def keys_match(tile_id: str) -> bool:                      # one merge key per point
+        try:
+            keys = np.load(tile_keys_path(run.ctx.out, tile_id), mmap_mode="r")
+        except (OSError, ValueError):
+            return False
+        return keys.shape == ((store.done_record("fuse", tile_id) or {}).get("num_points"),)
+
     for tile_id in store.done_keys("fuse"):
-        if not ply_matches(tile_path(run.ctx.out, tile_id), "fuse", tile_id):
-            log.warning("tile %s: its PLY is missing or damaged; it is fused again", tile_id)
+        if not (ply_matches(tile_path(run.ctx.out, tile_id), "fuse", tile_id)
+                and keys_match(tile_id)):
+            log.warning("tile %s: its PLY or merge keys are missing or damaged; it is fused again",
+                        tile_id)
             store.forget("fuse", tile_id)
     merged = Path(run.ctx.out) / run.ctx.config.merge.file_name
     if store.is_done("merge", "run") and not ply_matches(merged, "merge", "run"):

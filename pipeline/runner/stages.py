@@ -15,6 +15,7 @@ caches keyed by the scene and by the model config plus the checkpoint's fingerpr
 from __future__ import annotations
 
 import dataclasses
+import io
 import logging
 import os
 import resource
@@ -32,7 +33,9 @@ from fusion.voxel import VoxelGroups, voxel_centres, voxel_index
 from pipeline.disk import is_disk_error
 from pipeline.fingerprint import config_fingerprint, scene_fingerprint
 from pipeline.runner.plan import RunContext, TaskReport
-from pipeline.runner.tileplan import TILE_DIR, TileEntry, TilePlan, tile_path, write_tile_plan
+from pipeline.io.atomic import write_bytes_atomic
+from pipeline.runner.tileplan import (TILE_DIR, TileEntry, TilePlan, tile_keys_path, tile_path,
+                                     write_tile_plan)
 from pipeline.scene import Scene
 from pipeline.store import RunStore
 from tiling import (GroundFrame, TileGrid, assign_views_to_tiles, ground_bounds, plan_tile_grid)
@@ -266,14 +269,15 @@ def tile_task(ctx: RunContext, *after) -> TaskReport:
 # --- fuse -------------------------------------------------------------------------------------
 def _tile_points(ctx: RunContext, store: RunStore, scene: Scene, grid: TileGrid, tile: int,
                  views: tuple[int, ...]) -> dict:
-    """Points of ``views`` that belong to ``tile``'s core, as numpy columns (view order, then
-    pixel order). With voxels, a point belongs to the tile holding its voxel's centre."""
+    """Points of ``views`` that belong to ``tile``'s core, as numpy columns in view order, then
+    pixel order; ``keys`` (P,) int64 ``view << 32 | pixel index`` says so, whatever the tile.
+    With voxels, a point belongs to the tile holding its voxel's centre."""
     from pipeline.image_io import read_image
 
     fuse = ctx.config.fuse
     columns: dict[str, list] = {"points": [], "colors": [], "normals": [], "c_geo": [],
-                                "num_consistent": [], "voxels": []}
-    for v in views:
+                                "num_consistent": [], "voxels": [], "keys": []}
+    for v in sorted(views):
         view = scene.views[v]
         a = store.read_view("filter", v)
         result = FilterResult(mask=torch.from_numpy(a["mask"]),
@@ -291,6 +295,7 @@ def _tile_points(ctx: RunContext, store: RunStore, scene: Scene, grid: TileGrid,
         else:
             owner = grid.tile_of_points(points)
         keep = owner == tile
+        columns["keys"].append((np.int64(v) << 32) | vp.pixel_index.numpy().astype(np.int64)[keep])
         columns["points"].append(points[keep])
         columns["c_geo"].append(vp.c_geo.numpy()[keep])
         columns["num_consistent"].append(vp.num_consistent.numpy().astype(np.int32)[keep])
@@ -302,17 +307,19 @@ def _tile_points(ctx: RunContext, store: RunStore, scene: Scene, grid: TileGrid,
 
 
 def _cloud(ctx: RunContext, columns: dict):
-    """The tile's ``PlyCloud``: its points, or their voxel means."""
+    """(the tile's ``PlyCloud``, (N,) int64 merge keys ascending): its points in key order, or
+    their voxel means ordered by the smallest key of each voxel's points."""
     from pipeline.io.ply import PlyCloud
 
     fuse = ctx.config.fuse
     points, colors, normals = columns["points"], columns["colors"], columns["normals"]
-    c_geo, num_consistent = columns["c_geo"], columns["num_consistent"]
+    c_geo, num_consistent, keys = columns["c_geo"], columns["num_consistent"], columns["keys"]
     if points is None:
         points = np.zeros((0, 3))
         colors = np.zeros((0, 3), np.uint8) if fuse.colors else None
         normals = np.zeros((0, 3), np.float32) if fuse.normals else None
         c_geo, num_consistent = np.zeros(0, np.float32), np.zeros(0, np.int32)
+        keys = np.zeros(0, np.int64)
     elif fuse.voxel_size_m is not None:
         groups = VoxelGroups.of(columns["voxels"])
         points = groups.mean(points)
@@ -323,8 +330,15 @@ def _cloud(ctx: RunContext, columns: dict):
             normals = (normals / np.where(length > 0, length, 1.0)).astype(np.float32)
         c_geo = groups.mean(c_geo).astype(np.float32)
         num_consistent = groups.max(num_consistent)
+        first = np.full(len(groups), np.iinfo(np.int64).max)
+        np.minimum.at(first, groups.inverse, keys)
+        order = np.argsort(first, kind="stable")
+        points, c_geo, num_consistent, keys = (points[order], c_geo[order],
+                                               num_consistent[order], first[order])
+        colors = None if colors is None else colors[order]
+        normals = None if normals is None else normals[order]
     attributes = {"c_geo": c_geo, "num_consistent": num_consistent} if fuse.confidences else {}
-    return PlyCloud(points=points, colors=colors, normals=normals, attributes=attributes)
+    return PlyCloud(points=points, colors=colors, normals=normals, attributes=attributes), keys
 
 
 def fuse_task(ctx: RunContext, tile: int, tile_id: str, views: tuple[int, ...], grid: dict,
@@ -337,10 +351,13 @@ def fuse_task(ctx: RunContext, tile: int, tile_id: str, views: tuple[int, ...], 
     if store.is_done("fuse", tile_id):
         return _report("fuse", tile_id, started, clock, skipped=(tile_id,))
     try:
-        cloud = _cloud(ctx, _tile_points(ctx, store, worker_scene(ctx), TileGrid.from_dict(grid),
-                                         tile, views))
+        cloud, keys = _cloud(ctx, _tile_points(ctx, store, worker_scene(ctx),
+                                               TileGrid.from_dict(grid), tile, views))
         path = tile_path(ctx.out, tile_id)
         path.parent.mkdir(exist_ok=True)
+        buffer = io.BytesIO()          # np.save to a file hides ENOSPC in a short write
+        np.save(buffer, keys)
+        write_bytes_atomic(tile_keys_path(ctx.out, tile_id), buffer.getvalue())
         write_ply(path, cloud)
         store.mark_done("fuse", tile_id, {"num_points": len(cloud), "num_views": len(views)})
     except Exception as exc:
@@ -354,7 +371,8 @@ def fuse_task(ctx: RunContext, tile: int, tile_id: str, views: tuple[int, ...], 
 
 # --- merge ------------------------------------------------------------------------------------
 def merge_task(ctx: RunContext, tile_ids: tuple[str, ...], *after) -> TaskReport:
-    """Stream the tile PLYs (plan order) into ``OUT/<merge.file_name>``, atomically."""
+    """Merge the tile PLYs into ``OUT/<merge.file_name>`` (atomically) in the order of their
+    merge keys (view, then pixel): the same bytes however the scene was cut into tiles."""
     from pipeline.io.ply import PlyCloud, write_ply
     from pipeline.io.ply_merge import merge_ply_files
 
@@ -365,8 +383,9 @@ def merge_task(ctx: RunContext, tile_ids: tuple[str, ...], *after) -> TaskReport
     out = Path(ctx.out) / ctx.config.merge.file_name
     try:
         if tile_ids:
+            keys = [np.load(tile_keys_path(ctx.out, t), mmap_mode="r") for t in tile_ids]
             total = merge_ply_files([tile_path(ctx.out, t) for t in tile_ids], out,
-                                    comment=f"d2hc merged {len(tile_ids)} tiles")
+                                    comment="d2hc merged cloud", keys=keys)
         else:  # no view kept a point
             fuse = ctx.config.fuse
             write_ply(out, PlyCloud(np.zeros((0, 3)),

@@ -65,6 +65,11 @@ def tile_path(out: str | os.PathLike, tile_id: str) -> Path:
     return Path(out) / TILE_DIR / f"{tile_id}.ply"
 
 
+def tile_keys_path(out: str | os.PathLike, tile_id: str) -> Path:
+    """The (N,) int64 merge keys of tile ``tile_id``'s points (``.npy``, written by fuse)."""
+    return Path(out) / TILE_DIR / f"{tile_id}.keys.npy"
+
+
 def write_tile_plan(out: str | os.PathLike, plan: TilePlan) -> None:
     """Write ``OUT/tiles.json`` through a temporary file and a rename."""
     write_text_atomic(tile_plan_path(out), json.dumps(plan.to_dict()))

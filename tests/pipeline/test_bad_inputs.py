@@ -417,7 +417,8 @@ def test_read_only_out_is_refused(run_scene, mounted, capsys):
     assert "read-only file system" in line and str(folder) in line
 
 
-def test_a_full_disk_stops_the_run_and_it_resumes_once_space_is_freed(run_scene, finished_run,
+@pytest.mark.parametrize("room", [0.2, 0.5, 0.8])
+def test_a_full_disk_stops_the_run_and_it_resumes_once_space_is_freed(room, run_scene, finished_run,
                                                                        mounted, capsys):
     """The disk fills during the run: one line naming OUT, its mount and the space needed, no
     torn file trusted afterwards: after freeing space the same command completes, with the
@@ -427,7 +428,7 @@ def test_a_full_disk_stops_the_run_and_it_resumes_once_space_is_freed(run_scene,
     free = shutil.disk_usage(folder).free
     pages = sum(-(-p.stat().st_size // 4096) * 4096 for p in finished_run.rglob("*")
                 if p.is_file())
-    filler.write_bytes(b"\0" * (free - pages // 2))     # room for half of a finished run
+    filler.write_bytes(b"\0" * (free - int(room * pages)))    # room for part of a finished run
     out = folder / "out"
     assert main(["run", str(run_scene[0]), str(out), *FAST]) == 2
     line = one_error_line(capsys)

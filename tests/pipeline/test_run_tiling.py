@@ -1,6 +1,6 @@
 """The tile, fuse and merge stages: a tiled run fuses exactly the points of an untiled one (no
-point lost or duplicated at tile borders), with and without voxel averaging; the merged PLY is
-the concatenation of the tile PLYs."""
+point lost or duplicated at tile borders), with and without voxel averaging, and the merged PLY
+has the same bytes whatever the tiling and however many workers ran it."""
 
 from __future__ import annotations
 
@@ -17,13 +17,6 @@ from pipeline.runner.tileplan import read_tile_plan, tile_path
 from run_helpers import run_config
 
 SYNC = "cluster.scheduler_address=synchronous"
-
-
-def _rows(cloud) -> np.ndarray:
-    """Points with colours and confidences as rows, sorted (order-free comparison)."""
-    table = np.column_stack([cloud.points, cloud.colors, cloud.attributes["c_geo"],
-                             cloud.attributes["num_consistent"]])
-    return table[np.lexsort(table.T[::-1])]
 
 
 @pytest.fixture()
@@ -50,8 +43,7 @@ def test_tiled_fusion_equals_untiled(reference_run, retiled_copy):
     counts = [read_ply_header(tile_path(out, t.id)).count for t in plan.tiles]
     assert summary.num_tiles == len(plan.tiles) >= 4 and sum(c > 0 for c in counts) >= 4
     assert sum(counts) == len(tiled) == len(untiled)
-    rows = _rows(tiled)
-    np.testing.assert_array_equal(rows, _rows(untiled))
+    assert (out / "merged.ply").read_bytes() == (reference / "merged.ply").read_bytes()
     assert len(np.unique(tiled.points, axis=0)) == len(tiled)   # nothing twice at the borders
     # each tile holds exactly the points of its core
     for entry, count in zip(plan.tiles, counts):
@@ -65,10 +57,11 @@ def test_tiled_voxel_averaging_equals_untiled(reference_run, retiled_copy, run_s
     voxel = 2 * run_scene[1]["gsd_m"]
     one_summary, one_tile = retile(f"fuse.voxel_size_m={voxel}")
     assert one_summary.num_tiles == 1
+    one_tile_bytes = (out / "merged.ply").read_bytes()
     summary, tiled = retile(f"fuse.voxel_size_m={voxel}", "tile.tile_size_m=30")
     assert summary.num_tiles >= 4
     assert 0 < len(tiled) < 0.8 * reference_run[1].num_points   # voxels merge points
-    np.testing.assert_array_equal(_rows(tiled), _rows(one_tile))
+    assert (out / "merged.ply").read_bytes() == one_tile_bytes
     frame = read_tile_plan(out).grid.frame
     cells = np.floor(frame.to_ground(tiled.points) / voxel)
     assert len(np.unique(cells, axis=0)) == len(tiled)        # one point per voxel
@@ -83,3 +76,14 @@ def test_tile_size_from_target_points(retiled_copy):
     # tiles stay near the target (the estimate assumes evenly spread points)
     sizes = [read_ply_header(tile_path(out, t.id)).count for t in plan.tiles]
     assert max(sizes) <= 4 * 4000
+
+
+@pytest.mark.parametrize("workers", [1, 3])
+def test_the_merged_cloud_has_the_same_bytes_for_any_number_of_workers(workers, run_scene,
+                                                                       reference_run, tmp_path):
+    """The reference ran on 2 workers in one tile; this runs on ``workers`` in small tiles."""
+    out = tmp_path / "out"
+    summary = run_pipeline(run_scene[0], out, run_config(f"cluster.n_workers={workers}",
+                                                         "tile.tile_size_m=40"))
+    assert summary.complete and summary.num_tiles >= 4
+    assert (out / "merged.ply").read_bytes() == (reference_run[0] / "merged.ply").read_bytes()
