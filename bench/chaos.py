@@ -186,7 +186,8 @@ def main() -> None:
     for folder in (calm, chaos):
         shutil.rmtree(folder, ignore_errors=True)
     clock = time.perf_counter()
-    subprocess.run(run_command(scene, calm, args), check=True, stdout=subprocess.DEVNULL)
+    subprocess.run(run_command(scene, calm, args), check=True, stdout=subprocess.DEVNULL,
+                   stderr=subprocess.DEVNULL)
     calm_s = time.perf_counter() - clock
     print(f"undisturbed run: {calm_s:.1f} s")
 

@@ -22,6 +22,9 @@ validation:
   reference_views: 2
   depth: {num_depths: 128, spacing: inverse_depth}
   num_source_views: 4
+  # Held-out scene folders with ground-truth depth (e.g. BlendedMVS: roots [/data/BlendedMVS],
+  # list_file validation_list.txt), beside or instead of the synthetic seeds.
+  folders: {roots: [], list_file: null}
 batch_size: 2
 steps: 20000
 learning_rate: 0.001

@@ -39,13 +39,16 @@ class SceneFolders:
 
 @dataclass(frozen=True)
 class Validation:
-    """Held-out scenes evaluated every epoch at the test setting."""
+    """Held-out scenes evaluated every epoch at the test setting: synthetic seeds, scene folders
+    with ground-truth depth (e.g. BlendedMVS's ``validation_list.txt`` scenes), or both."""
 
     synth_seeds: tuple[int, ...] = (9000, 9001)
     views_per_scene: int = 12
     sizes: tuple[tuple[int, int], ...] = ((384, 288),)
     """Every seed is rendered at each of these (width, height); metrics are given per size and
     pooled."""
+    folders: SceneFolders = field(default_factory=SceneFolders)
+    """Held-out scene folders, at their own image size (metrics also under ``...@folders``)."""
     reference_views: int = 2
     """Views evaluated per scene."""
     depth: DepthSampling = field(default_factory=lambda: DepthSampling(128, "inverse_depth"))

@@ -34,21 +34,23 @@ def synth_scene(cache_dir: Path, seed: int, views: int, size: tuple[int, int],
     return read_scene(folder)
 
 
-def folder_scenes(folders: SceneFolders) -> list[Scene]:
-    """Scenes listed in the config: each root, or each name of ``list_file`` under each root."""
+def folder_scenes(folders: SceneFolders, purpose: str = "training") -> list[Scene]:
+    """Scenes listed in the config: each root, or each name of ``list_file`` under each root;
+    ValueError naming those without ground-truth depth (``purpose`` says which list)."""
     scenes = []
     for root in map(Path, folders.roots):
         if folders.list_file:
             listing = root / folders.list_file
             if not listing.is_file():
-                raise FileNotFoundError(f"folders.list_file: {listing} does not exist")
+                raise FileNotFoundError(f"{purpose} folders.list_file: {listing} does not exist")
             names = [ln.strip() for ln in listing.read_text().splitlines() if ln.strip()]
             scenes.extend(read_scene(root / name) for name in names)
         else:
             scenes.append(read_scene(root))
     missing = [s.root for s in scenes if not any(v.depth_gt_path for v in s.views)]
     if missing:
-        raise ValueError(f"training scenes without ground-truth depth: {missing[:3]}")
+        raise ValueError(f"{purpose} scenes without ground-truth depth: {[str(m) for m in missing[:3]]}"
+                         "; expected depth maps (BlendedMVS rendered_depth_maps/ or depths/)")
     return scenes
 
 

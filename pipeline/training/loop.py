@@ -148,6 +148,9 @@ def train(config: TrainConfig, out_dir: Path, resume: bool = False, max_steps: i
                 log.error("validation at step %d failed: %s", step, exc)
                 metrics = {"error": f"{type(exc).__name__}: {exc}"}
             net.train()
+            if not metrics:
+                log.info("validation at step %d: no held-out scenes (validation.synth_seeds and "
+                         "validation.folders are empty)", step)
             history["val"].append({"step": step, **metrics})
             log.info("validation at step %d: %s", step, json.dumps(metrics))
             plot_curves(history, out_dir / "curve.png")

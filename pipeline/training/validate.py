@@ -13,39 +13,59 @@ from pipeline.image_io import read_depth_gt
 from pipeline.io.atomic import atomic_write
 from pipeline.inference import view_batch
 from pipeline.training.config import TrainConfig
-from pipeline.training.data import synth_scene
+from pipeline.scene import Scene
+from pipeline.training.data import folder_scenes, synth_scene
 
 
-def validate(engine: SweepEngine, config: TrainConfig, cache_dir: Path, device: torch.device
-             ) -> dict[str, float]:
-    """Depth metrics (before filtering) over ``reference_views`` views of each held-out scene,
-    estimated by ``engine`` (the training network in eval mode).
+def validation_scenes(config: TrainConfig, cache_dir: Path) -> dict[str, list[Scene]]:
+    """The held-out scenes by group: one group per synthetic size (``"384x288"``: every seed
+    rendered at that size), and ``"folders"`` for ``validation.folders``; empty groups left out."""
+    val = config.validation
+    groups: dict[str, list[Scene]] = {}
+    if val.synth_seeds:
+        for size in val.sizes:
+            groups[f"{size[0]}x{size[1]}"] = [
+                synth_scene(cache_dir, seed, val.views_per_scene, size,
+                            config.synth.config if config.synth else None)
+                for seed in val.synth_seeds]
+    if val.folders.roots:
+        groups["folders"] = folder_scenes(val.folders, "validation")
+    return groups
+
+
+def validate(engine: SweepEngine, config: TrainConfig, cache_dir: Path, device: torch.device,
+             groups: dict[str, list[Scene]] | None = None) -> dict[str, float]:
+    """Depth metrics (before filtering) over ``reference_views`` views of each held-out scene
+    (``groups``, default ``validation_scenes``), estimated by ``engine`` (the training network
+    in eval mode); {} when there is no held-out scene.
 
     Views are spread evenly over each scene; GT-valid pixels are pooled over all scenes (keys
-    ``within_1pct`` ...) and, with several sizes, also per size (``within_1pct@768x576`` ...).
+    ``within_1pct`` ...) and, with several groups, also per group (``within_1pct@768x576``,
+    ``within_1pct@folders`` ...).
     """
     val = config.validation
-    preds, gts = {}, {}
-    for size in val.sizes:
-        key = f"{size[0]}x{size[1]}"
-        preds[key], gts[key] = [], []
-        for seed in val.synth_seeds:
-            scene = synth_scene(cache_dir, seed, val.views_per_scene, size,
-                                config.synth.config if config.synth else None)
-            picks = np.linspace(0, len(scene) - 1, val.reference_views).round().astype(int)
-            for index in picks:
+    groups = validation_scenes(config, cache_dir) if groups is None else groups
+    preds: dict[str, list] = {key: [] for key in groups}
+    gts: dict[str, list] = {key: [] for key in groups}
+    for key, scenes in groups.items():
+        for scene in scenes:
+            with_gt = [i for i, v in enumerate(scene.views) if v.depth_gt_path]
+            picks = np.linspace(0, len(with_gt) - 1, val.reference_views).round().astype(int)
+            for index in (with_gt[k] for k in np.unique(picks)):
                 batch = view_batch(scene, int(index), val.num_source_views, device)
                 hyp = val.depth.hypotheses(batch.depth_min, batch.depth_max).float()
                 est = engine.estimate(batch.images.float(), batch.K, batch.cam_from_world, hyp)
                 preds[key].append(est.depth[0].cpu().numpy().ravel())
                 gts[key].append(read_depth_gt(scene.views[int(index)]).ravel())
+    if not any(preds.values()):
+        return {}
 
     def metrics(p, g, suffix=""):
         found = depth_metrics(np.concatenate(p), np.concatenate(g))
         return {k + suffix: float(v) for k, v in found.items() if k.startswith(("abs_rel", "within"))}
 
     out = metrics([a for k in preds for a in preds[k]], [a for k in gts for a in gts[k]])
-    if len(val.sizes) > 1:
+    if len(groups) > 1:
         for key in preds:
             out.update(metrics(preds[key], gts[key], f"@{key}"))
     return out

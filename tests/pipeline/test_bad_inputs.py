@@ -406,8 +406,9 @@ def mounted(tmp_path):
         return folder
 
     yield mount
-    for folder in reversed(mounts):
-        subprocess.run(["umount", str(folder)], check=False)
+    for folder in reversed(mounts):       # lazily if a file there is still open
+        if subprocess.run(["umount", str(folder)], capture_output=True).returncode:
+            subprocess.run(["umount", "-l", str(folder)], check=False)
 
 
 def test_read_only_out_is_refused(run_scene, mounted, capsys):

@@ -111,12 +111,39 @@ def test_source_window_contains_the_projected_crop_centre(scene):
     assert checked >= 3
 
 
+def test_validation_on_held_out_scene_folders_beside_synthetic_seeds(tmp_path):
+    """``validation.folders``: a BlendedMVS-layout folder with ground truth is validated at its
+    own size, pooled with the synthetic seeds and reported on its own (``@folders``)."""
+    held_out = synthesize_scene(tmp_path / "held_out", 5, size=(96, 72), seed=9200)
+    config = _tiny_config("steps=1", "precision=fp32", f"validation.folders.roots=['{held_out}']")
+    train(config, tmp_path / "run")
+    val = json.loads(read_checkpoint(tmp_path / "run" / "last.pt")["extra"]["history"])["val"][-1]
+    for key in ("within_1pct", "within_1pct@folders", "within_1pct@96x72"):
+        assert 0.0 <= val[key] <= 1.0, val
+    # folders only, no synthetic scene at all (a real-data run)
+    config = _tiny_config("steps=1", "precision=fp32", "validation.synth_seeds=[]",
+                          f"validation.folders.roots=['{held_out}']", f"folders.roots=['{held_out}']",
+                          "synth=null")
+    train(config, tmp_path / "folders_only")
+    val = json.loads(read_checkpoint(tmp_path / "folders_only" / "last.pt")["extra"]["history"])
+    assert 0.0 <= val["val"][-1]["within_1pct"] <= 1.0 and "within_1pct@folders" not in val
+
+
 def test_a_failing_validation_loses_no_steps(tmp_path):
-    """No validation scenes (a folder-only run without synthetic seeds, say): the error is
-    logged and kept in the history, and the trained steps are saved."""
-    config = _tiny_config("validation.synth_seeds=[]", "steps=2", "precision=fp32")
+    """A held-out folder without ground truth: the error is logged and kept in the history, and
+    the trained steps are saved; with no held-out scene at all validation is skipped."""
+    held_out = synthesize_scene(tmp_path / "no_gt", 5, size=(96, 72), seed=9201)
+    for path in (held_out / "rendered_depth_maps").iterdir():
+        path.unlink()
+    config = _tiny_config("validation.synth_seeds=[]", "steps=2", "precision=fp32",
+                          f"validation.folders.roots=['{held_out}']")
     train(config, tmp_path / "run")
     state = read_checkpoint(tmp_path / "run" / "last.pt")
     assert state["extra"]["step"] == 2
     history = json.loads(state["extra"]["history"])
-    assert "error" in history["val"][-1] and (tmp_path / "run" / "curve.png").is_file()
+    assert "without ground-truth depth" in history["val"][-1]["error"]
+    assert (tmp_path / "run" / "curve.png").is_file()
+    train(_tiny_config("validation.synth_seeds=[]", "steps=1", "precision=fp32"),
+          tmp_path / "none")
+    history = json.loads(read_checkpoint(tmp_path / "none" / "last.pt")["extra"]["history"])
+    assert history["val"][-1] == {"step": 1}
