@@ -15,10 +15,16 @@ model:
   # Weights file (ours or the authors' released layout); null = model/weights/d2hc_aerial.pt.
   checkpoint: null
   depth:
-    # Number of depth hypotheses D per view.
+    # Number of depth hypotheses D per view, or auto: per view, enough that one step moves a
+    # source pixel by about pixels_per_step along its epipolar line (D follows the image size
+    # and the depth range), between 32 and max_depths.
     num_depths: 128
     # depth (uniform steps in depth) or inverse_depth (uniform in 1/depth, the paper's test setting).
     spacing: inverse_depth
+    # With num_depths auto: the epipolar shift of one step, in source pixels,
+    pixels_per_step: 1.0
+    # and the most hypotheses a view gets (time grows with D; memory does not).
+    max_depths: 512
   # Source views per reference view (its best-ranked neighbours in the pair list).
   num_source_views: 4
   # Network: probability = softmax mass of the winner and this many hypotheses on each side

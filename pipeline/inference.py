@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from model.hypotheses import DepthSampling, epipolar_span_px
 from pipeline.checkpoints import DEFAULT_WEIGHTS, load_model
 from pipeline.config import ModelSection
 from pipeline.image_io import read_image
@@ -93,6 +94,18 @@ def view_batch(scene: Scene, index: int, num_source_views: int, device: torch.de
                      torch.tensor([ref.depth_max], dtype=torch.float64, device=device))
 
 
+def view_sampling(sampling: DepthSampling, batch: ViewBatch) -> DepthSampling:
+    """``sampling`` with D resolved for this view when it is "auto" (``epipolar_span_px``)."""
+    if not sampling.is_auto:
+        return sampling
+    height, width = batch.images.shape[-2:]
+    span = epipolar_span_px(batch.K[0].cpu().numpy(), batch.cam_from_world[0].cpu().numpy(),
+                            float(batch.depth_min[0]), float(batch.depth_max[0]), width, height)
+    resolved = sampling.resolved(span)
+    log.debug("depth range spans %.1f px in the sources: D = %d", span, resolved.num_depths)
+    return resolved
+
+
 class DepthInferencer:
     """Holds the estimator (loaded once) and infers depth + probability for scene views."""
 
@@ -142,7 +155,8 @@ class DepthInferencer:
                     yield index, exc
 
     def _estimate(self, batch: ViewBatch) -> tuple[np.ndarray, np.ndarray]:
-        hyp = self.config.depth.hypotheses(batch.depth_min, batch.depth_max).float()
+        hyp = view_sampling(self.config.depth, batch).hypotheses(batch.depth_min,
+                                                                 batch.depth_max).float()
         if self.engine is not None:
             est = self.engine.estimate(batch.images, batch.K, batch.cam_from_world, hyp,
                                        self.config.prob_radius, self.config.refinement)

@@ -50,7 +50,7 @@ def run(args: argparse.Namespace) -> int:
     index = scene.index_of(args.view)
     view = scene.views[index]
     inferencer = DepthInferencer(config.model)
-    log.info("view %s: %dx%d, %d source views, D=%d (%s) on %s", view.name, view.width, view.height,
+    log.info("view %s: %dx%d, %d source views, D=%s (%s) on %s", view.name, view.width, view.height,
              min(len(view.neighbors), config.model.num_source_views), config.model.depth.num_depths,
              config.model.depth.spacing, inferencer.device)
     start = time.perf_counter()

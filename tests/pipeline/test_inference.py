@@ -66,3 +66,26 @@ def test_prob_radius_and_refinements_reach_the_depth_maps(run_scene, tmp_path):
     spacing = torch.diff(steps).max().item()
     assert np.abs(depth2 - depth0).max() <= spacing + 1e-4
     assert np.abs(depth3 - depth0).max() <= spacing / 2 + 1e-4
+
+
+def test_auto_depths_follow_the_view_and_equal_the_fixed_count_they_resolve_to(run_scene):
+    """``model.depth.num_depths=auto``: each view is swept with the D its epipolar shift asks
+    for, which gives the maps of a run with that D fixed."""
+    import numpy as np
+
+    from model.hypotheses import AUTO_MIN_DEPTHS, DepthSampling
+    from pipeline.readers import read_scene
+
+    scene = read_scene(run_scene[0])
+    auto = ModelSection(estimator="planesweep",            # small views: quarter-pixel steps
+                        depth=DepthSampling("auto", pixels_per_step=0.25, max_depths=256),
+                        num_source_views=2, device="cpu", torch_threads=1)
+    inferencer = inference.DepthInferencer(auto)
+    batch = inference.view_batch(scene, 3, 2, inferencer.device)
+    resolved = inference.view_sampling(auto.depth, batch).num_depths
+    assert AUTO_MIN_DEPTHS < resolved < 256
+    fixed = inference.DepthInferencer(ModelSection(
+        estimator="planesweep", depth=DepthSampling(resolved), num_source_views=2, device="cpu",
+        torch_threads=1))
+    for got, expected in zip(inferencer.infer(scene, 3), fixed.infer(scene, 3)):
+        np.testing.assert_array_equal(got, expected)
