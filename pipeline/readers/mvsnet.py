@@ -126,6 +126,12 @@ def read_mvsnet_layout(root: str | Path, layout: MVSNetLayout = MVSNET) -> Scene
     for view_id in ids:
         cam = read_cam_file(cams[view_id])
         width, height = image_size(images[view_id])
+        cx, cy = cam.K[0, 2], cam.K[1, 2]
+        if not (0 <= cx <= width and 0 <= cy <= height):
+            raise ValueError(f"{cams[view_id]}: field 'intrinsic' puts the principal point at "
+                             f"({cx:g}, {cy:g}), outside the {width}x{height} px image "
+                             f"{images[view_id].name}; expected the intrinsics of this image "
+                             "(scale K with the image when resizing it)")
         gt = None
         if layout.depth_gt_dir is not None:
             candidate = root / layout.depth_gt_dir / f"{images[view_id].stem}.pfm"

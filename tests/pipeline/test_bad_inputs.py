@@ -97,6 +97,15 @@ def missing_intrinsic_line(scene):
     path.write_text(path.read_text().replace("intrinsic", "intrinsics"))
 
 
+def intrinsics_of_a_larger_image(scene):
+    path = _cam(scene, 3)
+    lines = path.read_text().splitlines()
+    at = lines.index("intrinsic")
+    for row in (at + 1, at + 2):
+        lines[row] = " ".join(f"{3 * float(x):g}" for x in lines[row].split())
+    path.write_text("\n".join(lines) + "\n")
+
+
 def inverted_depth_range(scene):
     path = _cam(scene, 2)
     lines = path.read_text().splitlines()
@@ -170,6 +179,8 @@ SCENE_CASES = {
     "singular rotation": (singular_rotation, ["00000003_cam.txt line 2", "rotation"]),
     "extrinsic last row": (extrinsic_bad_last_row, ["00000000_cam.txt", "last row", "0 0 0 1"]),
     "missing intrinsic line": (missing_intrinsic_line, ["00000004_cam.txt", "'intrinsic'"]),
+    "K of a larger image": (intrinsics_of_a_larger_image,
+                            ["00000003_cam.txt", "principal point", "outside the 128x96"]),
     "inverted depth range": (inverted_depth_range, ["00000002_cam.txt", "0 < min < max"]),
     "missing cam file": (missing_cam_file, ["no cam file", "00000005.jpg"]),
     "pair self-reference": (pair_self_reference, ["pair.txt", "view 0 itself"]),
