@@ -537,3 +537,19 @@ def test_missing_garbage_and_code_carrying_checkpoints(run_scene, tmp_path, caps
 def test_an_unknown_view_name(run_scene, tmp_path, capsys):
     assert main(["depth", str(run_scene[0]), "--view", "nope", "--out", str(tmp_path)]) == 2
     assert "nope" in one_error_line(capsys)
+
+
+def test_a_view_with_no_sources_fails_alone_and_status_says_why(run_scene, tmp_path, capsys):
+    scene = tmp_path / "scene"
+    shutil.copytree(run_scene[0], scene)
+    path = scene / "cams" / "pair.txt"
+    lines = path.read_text().splitlines()
+    lines[2] = "0"                                   # view 0: no source views
+    path.write_text("\n".join(lines) + "\n")
+    out = tmp_path / "out"
+    assert main(["run", str(scene), str(out), *FAST]) == 3
+    capsys.readouterr()
+    assert main(["status", str(out)]) == 3
+    status = capsys.readouterr().out
+    assert "infer 00000000" in status and "no source views" in status
+    assert (out / "merged.ply").is_file()            # the other views completed
