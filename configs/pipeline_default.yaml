@@ -106,6 +106,9 @@ filter:
   num_neighbors: 10
   # Blank the neighbours' pixels whose probability is below prob_thresh before checking.
   mask_sources_by_prob: true
+  # When set, lambda per view instead of dynamic_lambda: a relative depth error of this many
+  # depth-hypothesis steps (at the view's median depth) costs as much as one pixel.
+  dynamic_depth_steps: null
 
 ground:
   # Up axis of the ground frame: auto (plane through the camera centres), view_direction or image_up.

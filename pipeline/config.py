@@ -101,11 +101,19 @@ class FilterSection(FilterConfig):
     """Neighbours (best-ranked first in the pair list) each view is checked against."""
     mask_sources_by_prob: bool = True
     """Blank the neighbours' pixels whose probability is below prob_thresh before checking."""
+    dynamic_depth_steps: float | None = None
+    """When set, lambda is per view instead of dynamic_lambda: a relative depth error of this
+    many depth-hypothesis steps (at the view's median depth, with the D the view was inferred
+    with) costs as much as one pixel of reprojection error. Carries across depth ranges, D and
+    image sizes, where one lambda does not."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.num_neighbors < 1:
             raise ValueError(f"filter.num_neighbors must be >= 1, got {self.num_neighbors}")
+        if self.dynamic_depth_steps is not None and not self.dynamic_depth_steps > 0:
+            raise ValueError(f"filter.dynamic_depth_steps must be > 0, got "
+                             f"{self.dynamic_depth_steps}")
 
 
 @dataclass(frozen=True)

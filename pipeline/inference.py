@@ -106,6 +106,26 @@ def view_sampling(sampling: DepthSampling, batch: ViewBatch) -> DepthSampling:
     return resolved
 
 
+def relative_depth_step(scene: Scene, index: int, config: ModelSection, depth: float) -> float:
+    """The relative spacing (step / depth) of view ``index``'s depth hypotheses at ``depth``,
+    with the D it is inferred with (``num_depths``, or what "auto" resolves to for it)."""
+    view = scene.views[index]
+    if view.depth_min is None or view.depth_max is None:
+        raise ValueError(f"view {view.name}: no depth range (cam file or sparse points needed)")
+    sampling = config.depth
+    if sampling.is_auto:
+        views = [view] + [scene.views[j] for j in scene.neighbor_indices(index,
+                                                                         config.num_source_views)]
+        span = epipolar_span_px(np.stack([v.K for v in views]),
+                                np.stack([v.cam_from_world for v in views]), view.depth_min,
+                                view.depth_max, view.width, view.height)
+        sampling = sampling.resolved(span)
+    intervals = sampling.num_depths - 1
+    if sampling.spacing == "inverse_depth":
+        return depth * (1.0 / view.depth_min - 1.0 / view.depth_max) / intervals
+    return (view.depth_max - view.depth_min) / intervals / depth
+
+
 class DepthInferencer:
     """Holds the estimator (loaded once) and infers depth + probability for scene views."""
 

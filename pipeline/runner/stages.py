@@ -33,6 +33,7 @@ from fusion.voxel import VoxelGroups, voxel_centres, voxel_index
 from pipeline.disk import is_disk_error
 from pipeline.fingerprint import config_fingerprint, scene_fingerprint
 from pipeline.runner.plan import RunContext, TaskReport
+from pipeline.inference import relative_depth_step
 from pipeline.io.atomic import write_bytes_atomic
 from pipeline.runner.tileplan import (TILE_DIR, TileEntry, TilePlan, tile_keys_path, tile_path,
                                      write_tile_plan)
@@ -150,6 +151,19 @@ def _empty_filter(height: int, width: int) -> FilterResult:
                         c_geo=zeros, num_consistent=torch.zeros((height, width), dtype=torch.int32))
 
 
+def _view_filter_config(ctx: RunContext, scene: Scene, v: int, depth: torch.Tensor):
+    """The filter config of view ``v``: with ``dynamic_depth_steps``, lambda = 1 / (that many
+    relative hypothesis steps at the view's median depth)."""
+    cfg = ctx.config.filter
+    if cfg.dynamic_depth_steps is None:
+        return cfg
+    valid = depth[depth > 0]
+    if not len(valid):
+        return cfg
+    step = relative_depth_step(scene, v, ctx.config.model, float(valid.median()))
+    return dataclasses.replace(cfg, dynamic_lambda=1.0 / (cfg.dynamic_depth_steps * step))
+
+
 def filter_view(ctx: RunContext, store: RunStore, scene: Scene, v: int) -> tuple[dict, list[int]]:
     """Filter view ``v`` against its neighbours whose depth the store holds.
 
@@ -173,7 +187,8 @@ def filter_view(ctx: RunContext, store: RunStore, scene: Scene, v: int) -> tuple
             sources.append(torch.from_numpy(src))
         result = filter_depth(depth, prob, view.K, view.cam_from_world, torch.stack(sources),
                               np.stack([scene.views[j].K for j in usable]),
-                              np.stack([scene.views[j].cam_from_world for j in usable]), cfg)
+                              np.stack([scene.views[j].cam_from_world for j in usable]),
+                              _view_filter_config(ctx, scene, v, depth))
     else:
         result = _empty_filter(*depth.shape)
     points = view_points(result, view.K, view.cam_from_world).points.numpy()

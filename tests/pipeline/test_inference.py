@@ -89,3 +89,34 @@ def test_auto_depths_follow_the_view_and_equal_the_fixed_count_they_resolve_to(r
         torch_threads=1))
     for got, expected in zip(inferencer.infer(scene, 3), fixed.infer(scene, 3)):
         np.testing.assert_array_equal(got, expected)
+
+
+@pytest.mark.parametrize("spacing", ["inverse_depth", "depth"])
+def test_relative_depth_step_is_the_spacing_of_the_hypotheses_there(run_scene, spacing):
+    import torch
+
+    from model.hypotheses import DepthSampling
+    from pipeline.readers import read_scene
+
+    scene = read_scene(run_scene[0])
+    view = scene.views[2]
+    config = ModelSection(depth=DepthSampling(64, spacing))
+    hyp = DepthSampling(64, spacing).hypotheses(torch.tensor([view.depth_min], dtype=torch.float64),
+                                                torch.tensor([view.depth_max], dtype=torch.float64))[0]
+    i = 20
+    expected = float((hyp[i + 1] - hyp[i]) / hyp[i])
+    got = inference.relative_depth_step(scene, 2, config, float(hyp[i]))
+    assert got == pytest.approx(expected, rel=0.02)
+
+
+def test_lambda_from_depth_steps_keeps_more_points_the_more_steps_it_allows(run_scene, tmp_path):
+    from pipeline.runner import run_pipeline
+    from run_helpers import run_config
+
+    kept = []
+    for steps in (0.25, 4.0):
+        summary = run_pipeline(run_scene[0], tmp_path / f"out_{steps}", run_config(
+            "cluster.scheduler_address=synchronous", f"filter.dynamic_depth_steps={steps}"))
+        assert summary.complete
+        kept.append(summary.num_points)
+    assert 0 < kept[0] < kept[1]
