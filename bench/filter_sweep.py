@@ -2,17 +2,19 @@
 synthetic surveys, with the same network depth maps for every setting.
 
 Run: ``.venv/bin/python bench/filter_sweep.py [--seeds 6000 6001 6002 6003] [--views 12]
-[--size 384x288] [--steps 0.5 1 2 3] [--taus 0.6 0.9 1.2 1.8] [--work /tmp/d2hc_filter_sweep]
+[--size 384x288] [--steps 0.5 1 2 3 4 6] [--taus 0.3 0.45 0.6 0.9 1.2 1.8]
+[--work /tmp/d2hc_filter_sweep]
 [--set KEY=VALUE ...]``
 
 Per seed (never the accuracy bench's 5000/5001, training's 1000+ or validation's 9000+) a
 survey is synthesized and reconstructed once with the default model (``run_pipeline``: D=128
 in inverse depth, 4 source views); then, for each filter setting, the run is redone from the
 filter stage (``restart_from="filter"``) and its merged cloud scored against the ground-truth
-points at tau = 1 and 2.5 ground sample distances. Settings swept: the dynamic check with
-lambda from the hypothesis spacing (``filter.dynamic_depth_steps``) and tau per visible
-neighbour (``dynamic_tau_scaling=in_frame``), against the paper's (lambda 200, tau 1.8), the
-paper's with ``in_frame`` scaling, and the fixed check (1 px, 1%, 3 views). Printed: F per
+points at tau = 1 and 2.5 ground sample distances. Settings: the default, the paper's (lambda
+200, tau 1.8), the paper's with ``in_frame`` scaling, the fixed check (1 px, 1%, 3 views), and
+a grid of the dynamic check with lambda from the hypothesis spacing
+(``filter.dynamic_depth_steps``) and tau per visible neighbour (``in_frame``); ``--steps`` and
+``--taus`` with no values leave the grid out. Printed: F per
 seed and the mean, precision and recall of the mean, sorted by mean F @ 1 GSD.
 """
 
@@ -38,8 +40,10 @@ BASE = ["model.depth.num_depths=128", "model.depth.spacing=inverse_depth",
 
 def settings(steps: list[float], taus: list[float]) -> dict[str, list[str]]:
     """Named filter settings: the presets, then the calibrated grid."""
-    named = {"paper (lambda 200, tau 1.8)": [],
-             "paper + in_frame": ["filter.dynamic_tau_scaling=in_frame"],
+    paper = ["filter.dynamic_depth_steps=null", "filter.dynamic_tau=1.8"]
+    named = {"default (steps 4, tau 0.45 in_frame)": [],
+             "paper (lambda 200, tau 1.8)": paper + ["filter.dynamic_tau_scaling=none"],
+             "paper + in_frame": paper + ["filter.dynamic_tau_scaling=in_frame"],
              "fixed (1 px, 1%, 3 views)": ["filter.check=fixed"]}
     for s in steps:
         for t in taus:
@@ -63,8 +67,8 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=[6000, 6001, 6002, 6003])
     parser.add_argument("--views", type=int, default=12)
     parser.add_argument("--size", default="384x288")
-    parser.add_argument("--steps", type=float, nargs="+", default=[0.5, 1, 2, 3])
-    parser.add_argument("--taus", type=float, nargs="+", default=[0.6, 0.9, 1.2, 1.8])
+    parser.add_argument("--steps", type=float, nargs="*", default=[0.5, 1, 2, 3, 4, 6])
+    parser.add_argument("--taus", type=float, nargs="*", default=[0.3, 0.45, 0.6, 0.9, 1.2, 1.8])
     parser.add_argument("--work", type=Path, default=Path("/tmp/d2hc_filter_sweep"))
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="a run-config override for every run (e.g. model.checkpoint=...)")
@@ -79,7 +83,8 @@ def main() -> None:
             synthesize_scene(scene_dir, args.views, size=size, seed=seed)
         run_dir = args.work / f"run_{seed}"
         clock = time.perf_counter()
-        run_pipeline(scene_dir, run_dir, load_run_config(None, BASE + args.set))   # infer once
+        run_pipeline(scene_dir, run_dir, load_run_config(None, BASE + args.set),   # infer once
+                     restart_from="filter" if run_dir.exists() else None)
         print(f"seed {seed}: depth maps in {time.perf_counter() - clock:.0f} s", flush=True)
         for name, overrides in named.items():
             config = load_run_config(None, BASE + args.set + overrides)

@@ -77,15 +77,17 @@ filter:
   check: dynamic
   # Drop pixels whose probability is below this (phi).
   prob_thresh: 0.4
-  # Weight of the relative depth error against the pixel error in c_ij (lambda).
+  # Weight of the relative depth error against the pixel error in c_ij (lambda; unused while
+  # dynamic_depth_steps is set). The defaults below are calibrated for aerial blocks on held-out
+  # surveys (bench/filter_sweep.py); configs/filter_paper.yaml has the paper's (200, 1.8, none).
   dynamic_lambda: 200.0
-  # Keep a pixel when C_geo = sum_j c_ij reaches this (tau).
-  dynamic_tau: 1.8
+  # Keep a pixel when C_geo = sum_j c_ij reaches this (tau; scaled as dynamic_tau_scaling says).
+  dynamic_tau: 0.45
   # c_ij from which a neighbour counts as consistent (e^-1).
   dynamic_min_view_consistency: 0.36787944117144233
   # none: keep when C_geo >= tau (the paper); in_frame: a pixel inside the images of only m of
   # the N neighbours checked needs tau * max(m, 1) / N.
-  dynamic_tau_scaling: none
+  dynamic_tau_scaling: in_frame
   # Levels 2..levels_max of the released check.
   levels_max: 10
   # Level i allows a reprojection error below i times this many pixels.
@@ -108,7 +110,7 @@ filter:
   mask_sources_by_prob: true
   # When set, lambda per view instead of dynamic_lambda: a relative depth error of this many
   # depth-hypothesis steps (at the view's median depth) costs as much as one pixel.
-  dynamic_depth_steps: null
+  dynamic_depth_steps: 4.0
 
 ground:
   # Up axis of the ground frame: auto (plane through the camera centres), view_direction or image_up.

@@ -97,11 +97,19 @@ class FilterSection(FilterConfig):
     dynamic_tau, ...) plus which neighbours' maps the stage reads and how it prepares them.
     """
 
+    # Calibrated for aerial blocks on held-out surveys (bench/filter_sweep.py): lambda from the
+    # hypothesis spacing and tau per visible neighbour; configs/filter_paper.yaml has the paper's.
+    dynamic_tau: float = 0.45
+    """Keep a pixel when C_geo = sum_j c_ij reaches this (tau; with in_frame: scaled by the
+    share of neighbours whose image the point lies in)."""
+    dynamic_tau_scaling: Literal["none", "in_frame"] = "in_frame"
+    """none: keep when C_geo >= tau (the paper). in_frame: a pixel inside the images of only m
+    of the N neighbours checked needs tau * max(m, 1) / N."""
     num_neighbors: int = 10
     """Neighbours (best-ranked first in the pair list) each view is checked against."""
     mask_sources_by_prob: bool = True
     """Blank the neighbours' pixels whose probability is below prob_thresh before checking."""
-    dynamic_depth_steps: float | None = None
+    dynamic_depth_steps: float | None = 4.0
     """When set, lambda is per view instead of dynamic_lambda: a relative depth error of this
     many depth-hypothesis steps (at the view's median depth, with the D the view was inferred
     with) costs as much as one pixel of reprojection error. Carries across depth ranges, D and

@@ -24,6 +24,13 @@ def test_preset_holds_every_default_with_a_comment():
             assert lines[i - 1].startswith("#"), f"no comment above {line!r}"
 
 
+def test_the_paper_filter_preset_restores_the_papers_check():
+    filter_ = load_run_config(str(preset_path("filter_paper"))).filter
+    assert (filter_.check, filter_.dynamic_lambda, filter_.dynamic_tau) == ("dynamic", 200.0, 1.8)
+    assert filter_.dynamic_tau_scaling == "none" and filter_.dynamic_depth_steps is None
+    assert load_run_config(str(preset_path("filter_paper"))).model == RunConfig().model
+
+
 def test_stage_fingerprints_cover_their_sections_only():
     assert set(STAGE_SECTIONS) == {n for n in FINGERPRINT_NAMES if n.startswith("config/")}
     base = RunConfig()

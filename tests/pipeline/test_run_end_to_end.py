@@ -23,8 +23,9 @@ def test_merged_cloud_matches_ground_truth(reference_run, run_scene):
     assert cloud.colors is not None and set(cloud.attributes) == {"c_geo", "num_consistent"}
     gt = read_ply(root / "gt_points.ply").points
     metrics = cloud_metrics(cloud.points, gt, taus=[2 * meta["gsd_m"]])["per_tau"][0]
-    assert metrics["precision"] >= 0.9
-    assert metrics["f_score"] >= 0.4
+    # the plane sweep through the calibrated filter: P 0.885, R 0.721 (the paper's: 0.966, 0.378)
+    assert metrics["precision"] >= 0.85
+    assert metrics["f_score"] >= 0.7
     # every stage done, each key once; the config written next to the outputs loads back
     by_stage = {s.stage: s for s in summary.stages}
     assert [(s.done, s.total, s.failed) for s in summary.stages] == \
