@@ -38,7 +38,7 @@ from pipeline.io.atomic import write_text_atomic
 from pipeline.runner import cluster as clusters
 from pipeline.runner import plan as planning
 from pipeline.runner.execute import DependencyFailed, Outcome, Progress, run_in_process, run_on_dask
-from pipeline.runner.plan import RunContext, TaskReport
+from pipeline.runner.tasks import RunContext, TaskReport
 from pipeline.runner.tileplan import read_tile_plan, tile_keys_path, tile_path
 from pipeline.scene import Scene
 from pipeline.store import STAGE_NAMES, FailureRecord, RunStore

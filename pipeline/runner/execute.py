@@ -14,7 +14,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from pipeline.runner.plan import Task, TaskReport
+from pipeline.runner.tasks import Task, TaskReport
 
 log = logging.getLogger(__name__)
 

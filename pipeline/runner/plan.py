@@ -3,7 +3,7 @@
 Planning is separate from execution (``pipeline.runner.execute``): the same task list runs in
 this process one task after another, or on a Dask cluster. A task's function is a stage
 function of ``pipeline.runner.stages``; it is called as ``func(*args, *dependency_reports)``
-and returns a ``TaskReport``. Tasks carry view indices, tile ids and paths, never arrays.
+and returns a ``TaskReport`` (``pipeline.runner.tasks``). Tasks carry view indices, tile ids and paths, never arrays.
 
 The view stages are planned from the scene and what the store has done (``plan_view_stages``);
 the tile-keyed stages only once the tile stage has cut the ground into tiles
@@ -13,69 +13,11 @@ the tile-keyed stages only once the tile stage has cut the ground into tiles
 from __future__ import annotations
 
 import uuid
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Sequence
 
-from pipeline.config import RunConfig
+from pipeline.runner import stages
+from pipeline.runner.tasks import RunContext, Task
 from pipeline.scene import Scene
-
-
-@dataclass(frozen=True)
-class RunContext:
-    """What every task needs to find its inputs; small, pickled into each task.
-
-    Fields: ``out`` run folder; ``scene_path`` and ``work_dir`` as given to ``read_scene``;
-    ``scene_fingerprint`` and ``checkpoint_fingerprint`` (workers check they read the same
-    scene, and key their model cache on the weights); ``ground_frame`` the
-    ``tiling.GroundFrame`` as a dict; ``config`` the resolved run config.
-    """
-
-    out: str
-    scene_path: str
-    work_dir: str
-    scene_fingerprint: str
-    checkpoint_fingerprint: str
-    ground_frame: dict
-    config: RunConfig
-
-
-@dataclass(frozen=True)
-class TaskReport:
-    """What a task did; returned by every stage function (small: it travels to the driver).
-
-    ``computed``, ``skipped`` (already done when the task ran) and ``failed`` hold store keys
-    (view indices, tile ids, "run"). ``seconds`` is the time spent inside the task, ``started``
-    its start (worker clock, epoch seconds), ``worker`` "host:pid", ``peak_rss_mb`` the peak
-    resident memory of the worker process so far, ``model_loads`` how many estimators that
-    process has built, ``num_points`` the points the task wrote (filter, fuse, merge).
-    """
-
-    stage: str
-    key: str
-    computed: tuple = ()
-    skipped: tuple = ()
-    failed: tuple = ()
-    seconds: float = 0.0
-    started: float = 0.0
-    worker: str = ""
-    peak_rss_mb: float = 0.0
-    model_loads: int = 0
-    num_points: int = 0
-
-
-@dataclass(frozen=True)
-class Task:
-    """One unit of work: ``func(*args, *reports of deps)`` produces ``items`` of ``stage``."""
-
-    key: str
-    stage: str
-    items: tuple
-    func: Callable
-    args: tuple
-    deps: tuple[str, ...] = ()
-    resources: dict | None = field(default=None, compare=False)
-    priority: int = 0
-    """Among tasks ready to run, higher first (Dask's ``priority``)."""
 
 
 def run_token() -> str:
@@ -97,7 +39,6 @@ def _key(stage: str, first, token: str) -> str:
 def plan_verify(ctx: RunContext, stage: str, views: Sequence[int], token: str,
                 views_per_task: int = 64) -> list[Task]:
     """Tasks reading back the chunks of ``views`` marked done in ``stage`` (drop damaged ones)."""
-    from pipeline.runner import stages
 
     return [Task(_key(f"verify_{stage}", b[0], token), f"verify_{stage}", b, stages.verify_task,
                  (ctx, stage, b)) for b in _batches(views, views_per_task)]
@@ -113,7 +54,6 @@ def plan_view_stages(ctx: RunContext, scene: Scene, infer_views: Sequence[int],
     filtering keeps up with inference. Infer tasks ask for the resource GPU=1 when
     ``cluster.use_gpu``.
     """
-    from pipeline.runner import stages
 
     cfg = ctx.config
     resources = {"GPU": 1} if cfg.cluster.use_gpu else None
@@ -135,14 +75,12 @@ def plan_view_stages(ctx: RunContext, scene: Scene, infer_views: Sequence[int],
 
 def plan_tile(ctx: RunContext, token: str) -> list[Task]:
     """The single tile task (cuts the ground plane, assigns views, writes ``tiles.json``)."""
-    from pipeline.runner import stages
 
     return [Task(_key("tile", "run", token), "tile", ("run",), stages.tile_task, (ctx,))]
 
 
 def plan_fuse(ctx: RunContext, tile_plan, tiles: Sequence, token: str) -> list[Task]:
     """One fuse task per ``tiles`` entry (``TileEntry``) of ``tile_plan``."""
-    from pipeline.runner import stages
 
     grid = tile_plan.grid.to_dict()
     return [Task(_key("fuse", t.id, token), "fuse", (t.id,), stages.fuse_task,
@@ -151,7 +89,6 @@ def plan_fuse(ctx: RunContext, tile_plan, tiles: Sequence, token: str) -> list[T
 
 def plan_merge(ctx: RunContext, tile_plan, token: str) -> list[Task]:
     """The merge task: every tile of ``tile_plan`` in plan order into the merged PLY."""
-    from pipeline.runner import stages
 
     return [Task(_key("merge", "run", token), "merge", ("run",), stages.merge_task,
                  (ctx, tuple(t.id for t in tile_plan.tiles)))]

@@ -32,7 +32,7 @@ from fusion.consistency import FilterResult, filter_depth
 from fusion.voxel import VoxelGroups, voxel_centres, voxel_index
 from pipeline.disk import is_disk_error
 from pipeline.fingerprint import config_fingerprint, scene_fingerprint
-from pipeline.runner.plan import RunContext, TaskReport
+from pipeline.runner.tasks import RunContext, TaskReport
 from pipeline.inference import relative_depth_step
 from pipeline.io.atomic import write_bytes_atomic
 from pipeline.runner.tileplan import (TILE_DIR, TileEntry, TilePlan, tile_keys_path, tile_path,

@@ -7,7 +7,8 @@ import numpy as np
 
 from pipeline.config import load_run_config
 from pipeline.runner.execute import DependencyFailed, run_in_process
-from pipeline.runner.plan import RunContext, Task, TaskReport, plan_view_stages
+from pipeline.runner.plan import plan_view_stages
+from pipeline.runner.tasks import RunContext, Task, TaskReport
 from pipeline.scene import Scene, View
 
 
