@@ -1,4 +1,5 @@
-"""Pure array functions: consistency filtering, depth fusion, back-projection, normals, metrics.
+"""Pure array functions: consistency filtering, depth fusion, back-projection, normals, a tile's
+fused cloud, metrics.
 
 No file I/O here: given tensors and cameras (see each module's ``Convention:``), return tensors.
 ``fusion.metrics`` (depth and point-cloud metrics, open3d KD-trees) is imported on its own so
@@ -9,9 +10,10 @@ from fusion.backproject import ViewPoints, backproject, concat_view_points, view
 from fusion.consistency import FilterConfig, FilterResult, check_consistency, filter_depth
 from fusion.normals import normals_from_depth
 from fusion.reprojection import Reprojection, reproject, stack_depth_maps
+from fusion.tile_cloud import TileCloud, merge_keys, view_part, voxel_average
 
 __all__ = [
     "FilterConfig", "FilterResult", "Reprojection", "ViewPoints", "backproject",
     "check_consistency", "concat_view_points", "filter_depth", "normals_from_depth", "reproject",
-    "stack_depth_maps", "view_points",
+    "stack_depth_maps", "view_points", "TileCloud", "merge_keys", "view_part", "voxel_average",
 ]

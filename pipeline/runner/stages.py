@@ -29,7 +29,8 @@ import torch
 
 from fusion.backproject import view_points
 from fusion.consistency import FilterResult, filter_depth
-from fusion.voxel import VoxelGroups, voxel_centres, voxel_index
+from fusion.tile_cloud import TileCloud, concat, view_part, voxel_average
+from fusion.voxel import voxel_centres, voxel_index
 from pipeline.disk import is_disk_error
 from pipeline.fingerprint import config_fingerprint, scene_fingerprint
 from pipeline.runner.tasks import RunContext, TaskReport
@@ -282,16 +283,15 @@ def tile_task(ctx: RunContext, *after) -> TaskReport:
 
 
 # --- fuse -------------------------------------------------------------------------------------
-def _tile_points(ctx: RunContext, store: RunStore, scene: Scene, grid: TileGrid, tile: int,
-                 views: tuple[int, ...]) -> dict:
-    """Points of ``views`` that belong to ``tile``'s core, as numpy columns in view order, then
-    pixel order; ``keys`` (P,) int64 ``view << 32 | pixel index`` says so, whatever the tile.
-    With voxels, a point belongs to the tile holding its voxel's centre."""
+def _tile_cloud(ctx: RunContext, store: RunStore, scene: Scene, grid: TileGrid, tile: int,
+                views: tuple[int, ...]) -> TileCloud:
+    """The fused cloud of ``tile``: the points of ``views`` in its core, in merge-key order
+    (``fusion.tile_cloud``). With voxels, a point belongs to the tile holding its voxel's centre,
+    and each voxel becomes one point."""
     from pipeline.image_io import read_image
 
     fuse = ctx.config.fuse
-    columns: dict[str, list] = {"points": [], "colors": [], "normals": [], "c_geo": [],
-                                "num_consistent": [], "voxels": [], "keys": []}
+    parts, voxels = [], []
     for v in sorted(views):
         view = scene.views[v]
         a = store.read_view("filter", v)
@@ -304,56 +304,28 @@ def _tile_points(ctx: RunContext, store: RunStore, scene: Scene, grid: TileGrid,
                          view_index=v)
         points = vp.points.numpy()
         if fuse.voxel_size_m is not None:
-            voxels = voxel_index(grid.frame.to_ground(points), fuse.voxel_size_m)
-            owner = grid.tile_of_uv(voxel_centres(voxels, fuse.voxel_size_m)[:, :2])
-            columns["voxels"].append(voxels[owner == tile])
+            cells = voxel_index(grid.frame.to_ground(points), fuse.voxel_size_m)
+            keep = grid.tile_of_uv(voxel_centres(cells, fuse.voxel_size_m)[:, :2]) == tile
+            voxels.append(cells[keep])
         else:
-            owner = grid.tile_of_points(points)
-        keep = owner == tile
-        columns["keys"].append((np.int64(v) << 32) | vp.pixel_index.numpy().astype(np.int64)[keep])
-        columns["points"].append(points[keep])
-        columns["c_geo"].append(vp.c_geo.numpy()[keep])
-        columns["num_consistent"].append(vp.num_consistent.numpy().astype(np.int32)[keep])
-        if fuse.colors:
-            columns["colors"].append(vp.colors.numpy()[keep])
-        if fuse.normals:
-            columns["normals"].append(vp.normals.numpy()[keep])
-    return {k: np.concatenate(v) if v else None for k, v in columns.items()}
+            keep = grid.tile_of_points(points) == tile
+        parts.append(view_part(vp, v, keep))
+    cloud = concat(parts, fuse.colors, fuse.normals)
+    if fuse.voxel_size_m is not None and voxels:
+        cloud = voxel_average(cloud, np.concatenate(voxels))
+    return cloud
 
 
-def _cloud(ctx: RunContext, columns: dict):
-    """(the tile's ``PlyCloud``, (N,) int64 merge keys ascending): its points in key order, or
-    their voxel means ordered by the smallest key of each voxel's points."""
+def _ply_cloud(ctx: RunContext, cloud: TileCloud):
+    """The ``PlyCloud`` written for ``cloud``: its columns, the confidences when
+    ``fuse.confidences``, and always the reference view of each point (``view``)."""
     from pipeline.io.ply import PlyCloud
 
-    fuse = ctx.config.fuse
-    points, colors, normals = columns["points"], columns["colors"], columns["normals"]
-    c_geo, num_consistent, keys = columns["c_geo"], columns["num_consistent"], columns["keys"]
-    if points is None:
-        points = np.zeros((0, 3))
-        colors = np.zeros((0, 3), np.uint8) if fuse.colors else None
-        normals = np.zeros((0, 3), np.float32) if fuse.normals else None
-        c_geo, num_consistent = np.zeros(0, np.float32), np.zeros(0, np.int32)
-        keys = np.zeros(0, np.int64)
-    elif fuse.voxel_size_m is not None:
-        groups = VoxelGroups.of(columns["voxels"])
-        points = groups.mean(points)
-        colors = None if colors is None else np.rint(groups.mean(colors)).astype(np.uint8)
-        if normals is not None:
-            normals = groups.mean(normals)
-            length = np.linalg.norm(normals, axis=1, keepdims=True)
-            normals = (normals / np.where(length > 0, length, 1.0)).astype(np.float32)
-        c_geo = groups.mean(c_geo).astype(np.float32)
-        num_consistent = groups.max(num_consistent)
-        first = np.full(len(groups), np.iinfo(np.int64).max)
-        np.minimum.at(first, groups.inverse, keys)
-        order = np.argsort(first, kind="stable")
-        points, c_geo, num_consistent, keys = (points[order], c_geo[order],
-                                               num_consistent[order], first[order])
-        colors = None if colors is None else colors[order]
-        normals = None if normals is None else normals[order]
-    attributes = {"c_geo": c_geo, "num_consistent": num_consistent} if fuse.confidences else {}
-    return PlyCloud(points=points, colors=colors, normals=normals, attributes=attributes), keys
+    attributes = ({"c_geo": cloud.c_geo, "num_consistent": cloud.num_consistent}
+                  if ctx.config.fuse.confidences else {})
+    attributes["view"] = cloud.view
+    return PlyCloud(points=cloud.points, colors=cloud.colors, normals=cloud.normals,
+                    attributes=attributes)
 
 
 def fuse_task(ctx: RunContext, tile: int, tile_id: str, views: tuple[int, ...], grid: dict,
@@ -366,14 +338,13 @@ def fuse_task(ctx: RunContext, tile: int, tile_id: str, views: tuple[int, ...], 
     if store.is_done("fuse", tile_id):
         return _report("fuse", tile_id, started, clock, skipped=(tile_id,))
     try:
-        cloud, keys = _cloud(ctx, _tile_points(ctx, store, worker_scene(ctx),
-                                               TileGrid.from_dict(grid), tile, views))
+        cloud = _tile_cloud(ctx, store, worker_scene(ctx), TileGrid.from_dict(grid), tile, views)
         path = tile_path(ctx.out, tile_id)
         path.parent.mkdir(exist_ok=True)
         buffer = io.BytesIO()          # np.save to a file hides ENOSPC in a short write
-        np.save(buffer, keys)
+        np.save(buffer, cloud.keys)
         write_bytes_atomic(tile_keys_path(ctx.out, tile_id), buffer.getvalue())
-        write_ply(path, cloud)
+        write_ply(path, _ply_cloud(ctx, cloud))
         store.mark_done("fuse", tile_id, {"num_points": len(cloud), "num_views": len(views)})
     except Exception as exc:
         if is_disk_error(exc):
@@ -388,7 +359,7 @@ def fuse_task(ctx: RunContext, tile: int, tile_id: str, views: tuple[int, ...], 
 def merge_task(ctx: RunContext, tile_ids: tuple[str, ...], *after) -> TaskReport:
     """Merge the tile PLYs into ``OUT/<merge.file_name>`` (atomically) in the order of their
     merge keys (view, then pixel): the same bytes however the scene was cut into tiles."""
-    from pipeline.io.ply import PlyCloud, write_ply
+    from pipeline.io.ply import write_ply
     from pipeline.io.ply_merge import merge_ply_files
 
     started, clock = time.time(), time.perf_counter()
@@ -403,12 +374,7 @@ def merge_task(ctx: RunContext, tile_ids: tuple[str, ...], *after) -> TaskReport
                                     comment="d2hc merged cloud", keys=keys)
         else:  # no view kept a point
             fuse = ctx.config.fuse
-            write_ply(out, PlyCloud(np.zeros((0, 3)),
-                                    colors=np.zeros((0, 3), np.uint8) if fuse.colors else None,
-                                    normals=np.zeros((0, 3), np.float32) if fuse.normals else None,
-                                    attributes={"c_geo": np.zeros(0, np.float32),
-                                                "num_consistent": np.zeros(0, np.int32)}
-                                    if fuse.confidences else {}))
+            write_ply(out, _ply_cloud(ctx, TileCloud.empty(fuse.colors, fuse.normals)))
             total = 0
         store.mark_done("merge", "run", {"num_points": total, "num_tiles": len(tile_ids),
                                          "path": str(out)})

@@ -20,7 +20,8 @@ def test_merged_cloud_matches_ground_truth(reference_run, run_scene):
     root, meta = run_scene
     cloud = read_ply(out / "merged.ply")
     assert summary.complete and summary.num_points == len(cloud) > 5000
-    assert cloud.colors is not None and set(cloud.attributes) == {"c_geo", "num_consistent"}
+    assert cloud.colors is not None
+    assert set(cloud.attributes) == {"c_geo", "num_consistent", "view"}
     gt = read_ply(root / "gt_points.ply").points
     metrics = cloud_metrics(cloud.points, gt, taus=[2 * meta["gsd_m"]])["per_tau"][0]
     # the plane sweep through the calibrated filter: P 0.885, R 0.721 (the paper's: 0.966, 0.378)
@@ -33,6 +34,23 @@ def test_merged_cloud_matches_ground_truth(reference_run, run_scene):
     assert by_stage["infer"].computed == 8 and by_stage["filter"].computed == 8
     assert yaml.safe_load((out / "config.yaml").read_text()) == to_dict(run_config())
     assert RunStore.open(out).config == to_dict(run_config())
+
+
+def test_every_point_names_the_view_it_was_seen_from(reference_run, run_scene):
+    """Provenance: a point's ``view`` is a view in whose image it lies, in front of the camera."""
+    from pipeline.readers import read_scene
+
+    cloud = read_ply(reference_run[0] / "merged.ply")
+    scene = read_scene(run_scene[0])
+    views = cloud.attributes["view"]
+    assert set(np.unique(views)) == set(range(len(scene)))
+    for v, view in enumerate(scene.views):
+        pts = cloud.points[views == v]
+        cam = pts @ view.cam_from_world[:3, :3].T + view.cam_from_world[:3, 3]
+        uv = cam @ view.K.T
+        x, y = uv[:, 0] / uv[:, 2], uv[:, 1] / uv[:, 2]
+        assert (cam[:, 2] > 0).all()
+        assert ((x > -0.5) & (x < view.width - 0.5) & (y > -0.5) & (y < view.height - 0.5)).all()
 
 
 def test_depth_stored_per_view_and_model_built_once_per_worker(reference_run, run_scene):
