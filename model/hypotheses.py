@@ -55,6 +55,15 @@ class DepthSampling:
         wanted = int(np.ceil(span_px / self.pixels_per_step)) + 1 if np.isfinite(span_px) else 0
         return replace(self, num_depths=int(np.clip(wanted, AUTO_MIN_DEPTHS, self.max_depths)))
 
+    def for_view(self, K, cam_from_world, depth_min: float, depth_max: float, width: int,
+                 height: int) -> "DepthSampling":
+        """``resolved`` for the view whose cameras (reference first) and depth range these are:
+        the epipolar span comes from ``epipolar_span_px``; a fixed D is returned as it is."""
+        if not self.is_auto:
+            return self
+        return self.resolved(epipolar_span_px(K, cam_from_world, depth_min, depth_max, width,
+                                              height))
+
     def _count(self) -> int:
         if self.is_auto:
             raise ValueError("num_depths 'auto' is resolved per view first "

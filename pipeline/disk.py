@@ -70,16 +70,16 @@ def check_run_folder(out: str | os.PathLike) -> None:
     that can be created, on a writable file system. Creates nothing."""
     out = Path(out)
     if out.exists() and not out.is_dir():
-        raise RunFolderError(f"OUT {out} is a file; expected a run folder (a new path, or the folder "
-                         "of an earlier d2hc run to continue)")
+        raise RunFolderError(f"OUT {out} is a file; expected a run folder (a new path, or the "
+                             "folder of an earlier d2hc run to continue)")
     parent = existing_parent(out)
     if not parent.is_dir():
-        raise RunFolderError(f"OUT {out}: {parent} is a file, so the run folder cannot be created "
-                         "there; expected a folder path")
+        raise RunFolderError(f"OUT {out}: {parent} is a file, so the run folder cannot be "
+                             "created there; expected a folder path")
     if os.statvfs(parent).f_flag & os.ST_RDONLY:
         mount, device = mount_of(parent)
-        raise RunFolderError(f"OUT {out} on {mount} ({device}): read-only file system; expected a "
-                         "writable folder")
+        raise RunFolderError(f"OUT {out} on {mount} ({device}): read-only file system; expected "
+                             "a writable folder")
 
 
 def warn_if_short_of_space(out: str | os.PathLike, needed_bytes: int, log) -> None:

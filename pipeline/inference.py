@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from model.hypotheses import DepthSampling, epipolar_span_px
+from model.hypotheses import DepthSampling
 from pipeline.checkpoints import DEFAULT_WEIGHTS, load_model
 from pipeline.config import ModelSection
 from pipeline.image_io import read_image
@@ -95,14 +95,13 @@ def view_batch(scene: Scene, index: int, num_source_views: int, device: torch.de
 
 
 def view_sampling(sampling: DepthSampling, batch: ViewBatch) -> DepthSampling:
-    """``sampling`` with D resolved for this view when it is "auto" (``epipolar_span_px``)."""
-    if not sampling.is_auto:
-        return sampling
+    """``sampling`` with D resolved for this view when it is "auto" (``DepthSampling.for_view``)."""
     height, width = batch.images.shape[-2:]
-    span = epipolar_span_px(batch.K[0].cpu().numpy(), batch.cam_from_world[0].cpu().numpy(),
-                            float(batch.depth_min[0]), float(batch.depth_max[0]), width, height)
-    resolved = sampling.resolved(span)
-    log.debug("depth range spans %.1f px in the sources: D = %d", span, resolved.num_depths)
+    resolved = sampling.for_view(batch.K[0].cpu().numpy(), batch.cam_from_world[0].cpu().numpy(),
+                                 float(batch.depth_min[0]), float(batch.depth_max[0]), width,
+                                 height)
+    if sampling.is_auto:
+        log.debug("auto depth sampling: D = %d", resolved.num_depths)
     return resolved
 
 
@@ -112,14 +111,10 @@ def relative_depth_step(scene: Scene, index: int, config: ModelSection, depth: f
     view = scene.views[index]
     if view.depth_min is None or view.depth_max is None:
         raise ValueError(f"view {view.name}: no depth range (cam file or sparse points needed)")
-    sampling = config.depth
-    if sampling.is_auto:
-        views = [view] + [scene.views[j] for j in scene.neighbor_indices(index,
-                                                                         config.num_source_views)]
-        span = epipolar_span_px(np.stack([v.K for v in views]),
-                                np.stack([v.cam_from_world for v in views]), view.depth_min,
-                                view.depth_max, view.width, view.height)
-        sampling = sampling.resolved(span)
+    views = [view] + [scene.views[j] for j in scene.neighbor_indices(index, config.num_source_views)]
+    sampling = config.depth.for_view(np.stack([v.K for v in views]),
+                                     np.stack([v.cam_from_world for v in views]),
+                                     view.depth_min, view.depth_max, view.width, view.height)
     intervals = sampling.num_depths - 1
     if sampling.spacing == "inverse_depth":
         return depth * (1.0 / view.depth_min - 1.0 / view.depth_max) / intervals

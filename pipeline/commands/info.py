@@ -7,9 +7,8 @@ from collections import Counter
 
 import numpy as np
 
-from pipeline.pycolmap_import import pycolmap
 from pipeline.readers import read_scene
-from pipeline.readers.colmap import DistortedModelError
+from pipeline.readers.colmap import DistortedModelError, describe_camera
 from pipeline.scene import Scene
 
 # Views without neighbours listed one per line up to this many, then summarised.
@@ -50,13 +49,12 @@ def describe_scene(scene: Scene) -> str:
 
 def describe_distorted_model(error: DistortedModelError) -> str:
     """What ``info`` says of a COLMAP model with lens distortion when no --work-dir is given."""
-    rec = pycolmap.Reconstruction(str(error.model_dir))
+    rec = error.reconstruction
     registered = [img for img in rec.images.values() if img.has_pose]
     lines = [f"scene:   {error.model_dir}", "layout:  colmap (lens distortion: not read further)",
              f"views:   {len(registered)} registered images", f"sparse points: {len(rec.points3D)}"]
     for cam_id, cam in sorted(rec.cameras.items()):
-        params = ", ".join(f"{v:.6g}" for v in cam.params)
-        lines.append(f"camera {cam_id}: {cam.model.name} {cam.width}x{cam.height} ({params})")
+        lines.append(f"camera {cam_id}: {describe_camera(cam)}")
     lines.append(f"distortion: camera(s) {', '.join(str(i) for i, _ in error.distorted)}; "
                  "`d2hc run SCENE OUT` undistorts the images into OUT/work/undistorted first "
                  "(`d2hc info --work-dir DIR` does it into DIR and reports the undistorted views)")

@@ -137,13 +137,15 @@ def _merge_by_key(inputs: list[tuple[Path, PlyHeader, np.ndarray]], out, block_b
     """Write the vertices of ``inputs`` in key order, a round at a time: each round reads a
     window of up to ``rows`` vertices per input, takes from every window the vertices whose key
     is at most the smallest window-last key (so the input that set it drains its window), sorts
-    them by key and writes them. Memory: about ``block_bytes`` of windows."""
+    them by key and writes them. Memory: about ``block_bytes`` of windows. Each key is checked
+    against the one before it once, when a window first reaches it."""
     vertex_bytes = inputs[0][1].vertex_bytes
     rows = max(256, block_bytes // (vertex_bytes * len(inputs)))
     row = np.dtype((np.void, vertex_bytes))
     files = [open(p, "rb") for p, _, _ in inputs]
     try:
         cursor = [0] * len(inputs)
+        checked = [0] * len(inputs)          # keys[:checked] are known to ascend
         while True:
             live = [i for i, (_, h, _) in enumerate(inputs) if cursor[i] < h.count]
             if not live:
@@ -152,10 +154,13 @@ def _merge_by_key(inputs: list[tuple[Path, PlyHeader, np.ndarray]], out, block_b
             cut = min(int(inputs[i][2][ends[i] - 1]) for i in live)
             picked_keys, picked_rows = [], []
             for i in live:
-                window = np.asarray(inputs[i][2][cursor[i]:ends[i]])
-                if (np.diff(window) <= 0).any():
+                keys = inputs[i][2]
+                fresh = np.asarray(keys[max(cursor[i], checked[i] - 1):ends[i]])
+                if (np.diff(fresh) <= 0).any():
                     raise ValueError(f"{inputs[i][0]}: its merge keys are not strictly "
                                      "ascending; expected them in the order of its vertices")
+                checked[i] = ends[i]
+                window = np.asarray(keys[cursor[i]:ends[i]])
                 take = int(np.searchsorted(window, cut, side="right"))
                 if take == 0:
                     continue

@@ -48,12 +48,20 @@ def find_colmap_model(root: Path) -> tuple[Path, Path | None] | None:
     return model_dir, next((d for d in image_dirs if d.is_dir()), None)
 
 
-class DistortedModelError(ValueError):
-    """A COLMAP model with lens distortion read without a folder to undistort it into."""
+def describe_camera(camera: pycolmap.Camera) -> str:
+    """``MODEL WxH (params...)`` of a COLMAP camera, for messages."""
+    params = ", ".join(f"{p:g}" for p in camera.params)
+    return f"{camera.model.name} {camera.width}x{camera.height} ({params})"
 
-    def __init__(self, model_dir: Path, distorted: list[tuple[int, str]], message: str):
+
+class DistortedModelError(ValueError):
+    """A COLMAP model with lens distortion read without a folder to undistort it into; carries
+    the model read (``reconstruction``) for whoever only inspects it."""
+
+    def __init__(self, model_dir: Path, distorted: list[tuple[int, str]],
+                 reconstruction: pycolmap.Reconstruction, message: str):
         super().__init__(message)
-        self.model_dir, self.distorted = model_dir, distorted
+        self.model_dir, self.distorted, self.reconstruction = model_dir, distorted, reconstruction
 
 
 def _load(model_dir: Path) -> pycolmap.Reconstruction:
@@ -95,10 +103,6 @@ def _check_bin_and_txt_agree(model_dir: Path, binary: pycolmap.Reconstruction) -
         return {img.name: img.cam_from_world().matrix() for img in rec.images.values()
                 if img.has_pose}
 
-    def cameras(rec):
-        return {i: (c.model.name, c.width, c.height, np.asarray(c.params))
-                for i, c in rec.cameras.items()}
-
     a, b = poses(binary), poses(text)
     differ = sorted(set(a) ^ set(b)) or sorted(n for n in a if not np.allclose(a[n], b[n],
                                                                              atol=1e-6))
@@ -106,19 +110,19 @@ def _check_bin_and_txt_agree(model_dir: Path, binary: pycolmap.Reconstruction) -
         raise ValueError(f"{model_dir}: the .bin and .txt models disagree ({len(a)} and {len(b)} "
                          f"registered images; first difference: image {differ[0]!r}); keep the one "
                          "that is current and remove the other")
-    ca, cb = cameras(binary), cameras(text)
+    ca, cb = binary.cameras, text.cameras
     differ = sorted(set(ca) ^ set(cb)) or sorted(
-        i for i in ca if ca[i][:3] != cb[i][:3] or not np.allclose(ca[i][3], cb[i][3], atol=1e-6))
+        i for i in ca if (ca[i].model, ca[i].width, ca[i].height) != (cb[i].model, cb[i].width,
+                                                                     cb[i].height)
+        or not np.allclose(ca[i].params, cb[i].params, atol=1e-6))
     if differ:
-        def show(cams, i):
-            if i not in cams:
-                return "absent"
-            model, w, h, params = cams[i]
-            return f"{model} {w}x{h} ({', '.join(f'{p:g}' for p in params)})"
-
         i = differ[0]
+
+        def show(cams):
+            return describe_camera(cams[i]) if i in cams else "absent"
+
         raise ValueError(f"{model_dir}: the .bin and .txt models disagree on camera {i} "
-                         f"(cameras.bin: {show(ca, i)}, cameras.txt: {show(cb, i)}); keep the one "
+                         f"(cameras.bin: {show(ca)}, cameras.txt: {show(cb)}); keep the one "
                          "that is current and remove the other")
 
 
@@ -201,7 +205,7 @@ def read_colmap(root: str | Path, work_dir: str | Path | None = None,
         if work_dir is None:
             listed = ", ".join(f"{i} ({m})" for i, m in distorted[:5])
             raise DistortedModelError(
-                model_dir, distorted, f"{model_dir}: camera(s) {listed} have lens distortion; MVS "
+                model_dir, distorted, rec, f"{model_dir}: camera(s) {listed} have lens distortion; MVS "
                 "needs undistorted images: pass work_dir (CLI: --work-dir DIR), where undistorted "
                 "images and model will be written")
         model_dir, image_dir = _undistort(model_dir, image_dir, Path(work_dir))

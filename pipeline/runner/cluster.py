@@ -137,12 +137,21 @@ def connect(cluster: ClusterSection):
                          f"{cluster.connect_timeout_s:g} s ({type(exc).__name__}); check the address "
                          "and port, and that `dask scheduler` runs there and is reachable"
                          f"{hint} (cluster.connect_timeout_s sets the wait)") from exc
-    with client:
+    lost = False
+    try:
+        yield client
+    except SchedulerLost:
+        lost = True
+        raise
+    finally:      # after a lost scheduler, closing cancels the client's reconnect, which it logs
+        quiet = logging.getLogger("distributed.client")
+        level = quiet.level
+        if lost:
+            quiet.setLevel(logging.CRITICAL)
         try:
-            yield client
-        except SchedulerLost:       # closing cancels the client's reconnect, which it logs
-            logging.getLogger("distributed.client").setLevel(logging.CRITICAL)
-            raise
+            client.close()
+        finally:
+            quiet.setLevel(level)
 
 
 @contextlib.contextmanager

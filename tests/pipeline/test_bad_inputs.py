@@ -46,6 +46,22 @@ def one_error_line(capsys) -> str:
     return errors[0]
 
 
+def refused_untouched(source: Path, finished: Path, breaker, keywords, tmp_path, capsys) -> Path:
+    """Copy ``source`` and its finished run folder, break the copy with ``breaker``: ``d2hc run``
+    must exit 2 with one line holding every keyword and leave the run folder as it was.
+    Returns the broken scene."""
+    scene, out = tmp_path / "scene", tmp_path / "out"
+    shutil.copytree(source, scene)
+    shutil.copytree(finished, out)
+    breaker(scene)
+    before = snapshot(out)
+    assert main(["run", str(scene), str(out), *FAST]) == 2
+    line = one_error_line(capsys)
+    assert all(word in line for word in keywords), line
+    assert snapshot(out) == before
+    return scene
+
+
 # --- scene files ----------------------------------------------------------------------------
 def _cam(scene: Path, view: int) -> Path:
     return scene / "cams" / f"{view:08d}_cam.txt"
@@ -205,16 +221,7 @@ INFO_LISTS = {"image size differs": "160x120"}
 def test_a_broken_scene_is_refused_and_the_run_folder_is_untouched(case, run_scene, finished_run,
                                                                    tmp_path, capsys):
     breaker, keywords = SCENE_CASES[case]
-    scene, out = tmp_path / "scene", tmp_path / "out"
-    shutil.copytree(run_scene[0], scene)
-    shutil.copytree(finished_run, out)
-    breaker(scene)
-    before = snapshot(out)
-    assert main(["run", str(scene), str(out), *FAST]) == 2
-    line = one_error_line(capsys)
-    for word in keywords:
-        assert word in line, line
-    assert snapshot(out) == before
+    scene = refused_untouched(run_scene[0], finished_run, breaker, keywords, tmp_path, capsys)
     if case in INFO_LISTS:                           # info reports it instead of refusing
         assert main(["info", str(scene)]) == 0
         assert INFO_LISTS[case] in capsys.readouterr().out
@@ -312,15 +319,7 @@ COLMAP_CASES = {
 def test_a_broken_colmap_model_is_refused_and_the_run_folder_is_untouched(case, colmap_run,
                                                                           tmp_path, capsys):
     breaker, keywords = COLMAP_CASES[case]
-    scene, out = tmp_path / "scene", tmp_path / "out"
-    shutil.copytree(colmap_run[0], scene)
-    shutil.copytree(colmap_run[1], out)
-    breaker(scene)
-    before = snapshot(out)
-    assert main(["run", str(scene), str(out), *FAST]) == 2
-    line = one_error_line(capsys)
-    assert all(word in line for word in keywords), line
-    assert snapshot(out) == before
+    scene = refused_untouched(*colmap_run, breaker, keywords, tmp_path, capsys)
     assert main(["info", str(scene)]) == 2
     assert keywords[1] in one_error_line(capsys)
     assert not (tmp_path / "outside.png").exists()

@@ -4,6 +4,7 @@ stops the run with exit 1 and a message, and the run resumes."""
 
 from __future__ import annotations
 
+import contextlib
 import datetime
 import ipaddress
 import json
@@ -85,31 +86,38 @@ def _certificates(folder: Path) -> dict[str, Path]:
             "cert": write(folder / "cert.pem", cert=cert), "key": write(folder / "key.pem", key=key)}
 
 
-@pytest.fixture(scope="module")
-def tls_cluster(tmp_path_factory):
-    """(address, certificate files) of a ``dask scheduler`` and one ``dask worker`` on loopback
-    speaking TLS only."""
-    folder = tmp_path_factory.mktemp("tls")
-    files = _certificates(folder)
-    tls = ["--tls-ca-file", str(files["ca"]), "--tls-cert", str(files["cert"]),
-           "--tls-key", str(files["key"])]
+@contextlib.contextmanager
+def dask_cluster(folder: Path, *options: str):
+    """(address, scheduler process) of a ``dask scheduler`` and one ``dask worker`` on loopback,
+    both started with ``options`` (e.g. TLS files); stopped on exit."""
     scheduler_file = folder / "scheduler.json"
-    procs = [subprocess.Popen([*SCHEDULER, "--protocol", "tls", "--host",
-                               "127.0.0.1", "--port", "0", "--no-dashboard", "--scheduler-file",
-                               str(scheduler_file), *tls], stderr=subprocess.DEVNULL)]
+    procs = [subprocess.Popen([*SCHEDULER, "--host", "127.0.0.1", "--port", "0",
+                               "--no-dashboard", "--scheduler-file", str(scheduler_file),
+                               *options], stderr=subprocess.DEVNULL)]
     try:
         deadline = time.monotonic() + 60
         while not scheduler_file.exists() and time.monotonic() < deadline:
             time.sleep(0.2)
         address = json.loads(scheduler_file.read_text())["address"]
-        procs.append(subprocess.Popen([*WORKER, address, "--nthreads", "1",
-                                       "--host", "127.0.0.1", "--no-dashboard", *tls],
+        procs.append(subprocess.Popen([*WORKER, address, "--nthreads", "1", "--host",
+                                       "127.0.0.1", "--no-dashboard", *options],
                                       stderr=subprocess.DEVNULL))
-        yield address, files
+        yield address, procs[0]
     finally:
         for proc in reversed(procs):
-            proc.terminate()
+            proc.kill()
             proc.wait(30)
+
+
+@pytest.fixture(scope="module")
+def tls_cluster(tmp_path_factory):
+    """(address, certificate files) of a cluster on loopback speaking TLS only."""
+    folder = tmp_path_factory.mktemp("tls")
+    files = _certificates(folder)
+    tls = ["--tls-ca-file", str(files["ca"]), "--tls-cert", str(files["cert"]),
+           "--tls-key", str(files["key"])]
+    with dask_cluster(folder, "--protocol", "tls", *tls) as (address, _):
+        yield address, files
 
 
 def _tls_settings(files, ca="ca") -> list[str]:
@@ -149,20 +157,9 @@ def test_tls_without_certificates_or_with_the_wrong_ca_is_refused(tls_cluster, r
 
 # --- a scheduler that dies mid-run ----------------------------------------------------------
 def test_a_scheduler_that_dies_mid_run_stops_it_resumably(run_scene, tmp_path):
-    scheduler_file = tmp_path / "scheduler.json"
-    scheduler = subprocess.Popen([*SCHEDULER, "--host", "127.0.0.1", "--port", "0",
-                                  "--no-dashboard", "--scheduler-file", str(scheduler_file)],
-                                 stderr=subprocess.DEVNULL)
-    worker = None
-    try:
-        deadline = time.monotonic() + 60
-        while not scheduler_file.exists() and time.monotonic() < deadline:
-            time.sleep(0.2)
-        address = json.loads(scheduler_file.read_text())["address"]
-        worker = subprocess.Popen([*WORKER, address, "--nthreads", "1", "--no-dashboard"],
-                                  stderr=subprocess.DEVNULL)
-        out = tmp_path / "out"
-        slow = ["model.depth.num_depths=384", "cluster.infer_views_per_task=1"]
+    out = tmp_path / "out"
+    slow = ["model.depth.num_depths=384", "cluster.infer_views_per_task=1"]
+    with dask_cluster(tmp_path) as (address, scheduler):
         run = subprocess.Popen([sys.executable, "-m", "pipeline.cli", "run", str(run_scene[0]),
                                 str(out), "--scheduler", address, "--no-progress",
                                 *run_args(*slow)], stdout=subprocess.DEVNULL,
@@ -172,11 +169,6 @@ def test_a_scheduler_that_dies_mid_run_stops_it_resumably(run_scene, tmp_path):
             time.sleep(0.05)
         scheduler.kill()
         err = run.communicate(timeout=120)[1]
-    finally:
-        for proc in (worker, scheduler):
-            if proc is not None:
-                proc.kill()
-                proc.wait(30)
     assert run.returncode == 1, err
     assert "Traceback" not in err, err
     last = err.strip().splitlines()[-1]
