@@ -1,0 +1,23 @@
+"""``d2hc report OUT``: write (or rewrite) the run report ``OUT/report.html`` of a run folder, with
+its images in ``OUT/report_files/``; works on a finished, running or partial run.
+
+Exit status: 0 when the page is written, 2 when ``OUT`` holds no run.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+
+def run(args: argparse.Namespace) -> int:
+    from pipeline.report import write_report
+
+    write_report(args.out)   # logs what it wrote; NoRunError (a FileNotFoundError): exit 2
+    return 0
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser("report", help="write the HTML report of a d2hc run folder",
+                                   description=__doc__.split("\n\n")[0])
+    parser.add_argument("out", help="run folder of `d2hc run`")
+    parser.set_defaults(func=run)
