@@ -1,13 +1,17 @@
 # Defaults of `d2hc run` (pipeline/config.py, RunConfig): every field, one comment each.
 # Pass a partial copy with --config FILE, or single values with --set section.key=value.
-# Unknown keys are an error. Changing a value of scene, model, filter, ground, tile, fuse or
-# merge changes that stage's fingerprint: resuming an earlier run then needs --restart-from.
+# Unknown keys are an error. Changing a value of scene, model, filter, ground, tile, fuse,
+# merge, dsm or ortho changes that stage's fingerprint: resuming an earlier run then needs
+# --restart-from.
 
 scene:
   # Longest image side the network sees (resize, then crop); null = the files' size.
   max_size_px: null
   # Width and height are cropped to multiples of this (the network needs 4).
   size_multiple: 4
+  # The CRS the scene's coordinates are in ("EPSG:32632" or WKT; projected, metres, Z up):
+  # products are then in its XY; null = a local ground frame from the cameras.
+  crs: null
 
 model:
   # network (DH-RMVSNet) or planesweep (classical ZNCC plane sweep, needs no weights).
@@ -135,8 +139,46 @@ fuse:
   confidences: true
 
 merge:
-  # Name of the merged PLY inside the output folder.
+  # Name of the merged PLY inside the output folder (the LAZ / LAS cloud takes its stem).
   file_name: merged.ply
+  # Merged clouds to write: ply (scene coordinates), laz / las (LAS 1.4, products' frame).
+  formats: [ply, laz]
+
+dsm:
+  # Write OUT/dsm.tif (a Cloud-Optimized GeoTIFF) and, with ortho, OUT/ortho.tif on its grid.
+  enabled: true
+  # Cell side in metres; null = gsd_multiple x the views' median ground sample distance.
+  cell_m: null
+  # Cell side in ground sample distances when cell_m is null.
+  gsd_multiple: 2.0
+  # A cell's height: this percentile of its fused points' heights (a robust top surface).
+  percentile: 90.0
+  # Holes of at most this many cells are filled by interpolation; larger ones stay nodata.
+  fill_max_cells: 64
+
+ortho:
+  # Relative depth agreement |d - z| <= tol * z for a view's filtered depth to see a cell.
+  depth_tolerance: 0.01
+  # Share of the bilinear weight the agreeing depth taps must carry for the view to see it.
+  min_surface_weight: 0.25
+  # Pixels over which a view's weight ramps up from its image and depth-mask borders (0: off).
+  feather_px: 16.0
+  # Exponent of cos(angle from up) in a view's weight: larger prefers nadir views more.
+  nadir_power: 2.0
+  # Exponent of f / z (pixels per metre) in a view's weight: larger prefers finer views more.
+  resolution_power: 1.0
+  # Power on the whole weight before the blend: larger lets the best view dominate more.
+  sharpness: 4.0
+  # Estimate and divide out a gain per view and colour channel (once for the whole scene).
+  exposure_correction: true
+  # Most rounds of the gain estimate.
+  exposure_iterations: 20
+  # At most this many DSM cells (an even subsample) estimate the gains.
+  exposure_sample_cells: 262144
+  # Cells coloured at once per view (bounds the temporaries).
+  chunk_cells: 1048576
+  # Write OUT/ortho.tif (RGBA COG on the DSM's grid).
+  enabled: true
 
 cluster:
   # Dask scheduler to connect to (tcp://host:8786); null = start a LocalCluster;

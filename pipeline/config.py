@@ -4,15 +4,18 @@ Sections map onto stages; ``STAGE_SECTIONS`` says which sections each stage's fi
 the run store (``pipeline.store.STAGES``) covers, so changing a value refuses to resume a run
 whose results it would change:
 
-    config/infer   scene, model (less model.checkpoint, model.device, model.torch_threads,
-                   model.precision, model.compile: the checkpoint's bytes have their own
-                   fingerprint; device, threads, precision and compilation change depth only
-                   within the fast path's tested bounds; less model.planesweep unless it is
-                   the estimator)
-    config/filter  filter, ground (view bounds are recorded in the ground frame)
-    config/tile    tile
+    config/infer   scene (less scene.crs), model (less model.checkpoint, model.device,
+                   model.torch_threads, model.precision, model.compile: the checkpoint's bytes
+                   have their own fingerprint; device, threads, precision and compilation
+                   change depth only within the fast path's tested bounds; less
+                   model.planesweep unless it is the estimator)
+    config/filter  filter, ground and scene.crs (view bounds are recorded in the ground frame,
+                   which the CRS sets)
+    config/tile    tile, and dsm.enabled, dsm.cell_m, dsm.gsd_multiple (tile edges lie on
+                   DSM cell edges)
     config/fuse    fuse
     config/merge   merge
+    config/dsm     dsm
 
 ``cluster`` says where tasks run and is never fingerprinted. Values can be overridden from the
 command line with ``--set section.key=value``.
@@ -22,9 +25,11 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Literal
 
 from fusion.consistency import FilterConfig
+from fusion.ortho import OrthoConfig
 from model.hypotheses import DepthSampling
 from model.inference import REFINEMENTS
 from model.precision import Precision
@@ -41,6 +46,34 @@ class SceneSection:
     """Longest image side the network sees (images are resized and cropped); None = file size."""
     size_multiple: int = 4
     """Width and height are cropped to multiples of this (the network needs 4)."""
+    crs: str | None = None
+    """The coordinate reference system the scene's coordinates are already in ("EPSG:32632",
+    or WKT): a projected CRS in metres with Z up (MVSNet cams in UTM, a COLMAP model aligned
+    to GPS). Products (LAZ, DSM, orthophoto) are then in its XY with Z up; None = a local
+    ground frame from the cameras, and the products' metadata says "local"."""
+
+    def __post_init__(self) -> None:
+        if self.crs is not None:
+            crs_wkt(self.crs)   # validates
+
+
+def crs_wkt(crs: str) -> str:
+    """WKT of ``scene.crs``; ValueError unless pyproj reads it as a projected CRS in metres."""
+    import pyproj
+
+    try:
+        parsed = pyproj.CRS.from_user_input(crs)
+    except pyproj.exceptions.CRSError as exc:
+        raise ValueError(f"scene.crs: {crs!r} is not a coordinate reference system pyproj "
+                         f"knows ({exc})") from exc
+    if not parsed.is_projected:
+        raise ValueError(f"scene.crs: {crs!r} ({parsed.name}) is not a projected CRS; d2hc "
+                         "needs X, Y in metres and Z up (e.g. a UTM zone, EPSG:326xx)")
+    units = {axis.unit_name for axis in parsed.axis_info}
+    if units - {"metre", "meter"}:
+        raise ValueError(f"scene.crs: {crs!r} ({parsed.name}) has axes in {sorted(units)}; "
+                         "expected metres")
+    return parsed.to_wkt()
 
 
 @dataclass(frozen=True)
@@ -172,17 +205,74 @@ class FuseSection:
             raise ValueError(f"fuse.voxel_size_m must be > 0 or null, got {self.voxel_size_m}")
 
 
+CloudFormat = Literal["ply", "laz", "las"]
+
+
 @dataclass(frozen=True)
 class MergeSection:
     """The merged cloud (the merge stage)."""
 
     file_name: str = "merged.ply"
-    """Name of the merged PLY inside the output folder."""
+    """Name of the merged PLY inside the output folder (the LAS/LAZ cloud takes its stem)."""
+    formats: tuple[CloudFormat, ...] = ("ply", "laz")
+    """Merged clouds to write: ply (scene coordinates, doubles), laz / las (LAS 1.4, point
+    format 7, in the products' frame: the CRS or the local ground frame, Z up)."""
 
     def __post_init__(self) -> None:
         if "/" in self.file_name or not self.file_name.endswith(".ply"):
             raise ValueError(f"merge.file_name must be a plain file name ending in .ply, "
                              f"got {self.file_name!r}")
+        if not self.formats or len(set(self.formats)) != len(self.formats):
+            raise ValueError(f"merge.formats: expected one or more of ply, laz, las, each once; "
+                             f"got {list(self.formats)}")
+
+    def paths(self, out) -> dict[str, Path]:
+        """Format -> the merged cloud's path in run folder ``out`` (the PLY always: the others
+        are converted from it)."""
+        ply = Path(out) / self.file_name
+        return {"ply": ply, **{f: ply.with_suffix(f".{f}") for f in self.formats if f != "ply"}}
+
+
+@dataclass(frozen=True)
+class DsmSection:
+    """The digital surface model (the dsm stage): a raster of the fused points' top surface."""
+
+    enabled: bool = True
+    """Write ``OUT/dsm.tif`` (and the orthophoto, which lies on its grid)."""
+    cell_m: float | None = None
+    """Cell side in metres (scene units); None = gsd_multiple x the views' median ground
+    sample distance. Tile edges are put on cell edges, so it is an input of the tile plan."""
+    gsd_multiple: float = 2.0
+    """Cell side in ground sample distances when cell_m is None."""
+    percentile: float = 90.0
+    """A cell's height: this percentile of the heights of the fused points in it (a robust
+    top surface)."""
+    fill_max_cells: int = 64
+    """Holes of at most this many cells are filled by interpolation; larger ones stay nodata."""
+
+    def __post_init__(self) -> None:
+        if self.cell_m is not None and not self.cell_m > 0:
+            raise ValueError(f"dsm.cell_m must be > 0 or null, got {self.cell_m}")
+        if not self.gsd_multiple > 0:
+            raise ValueError(f"dsm.gsd_multiple must be > 0, got {self.gsd_multiple}")
+        if not 0 <= self.percentile <= 100:
+            raise ValueError(f"dsm.percentile must be in [0, 100], got {self.percentile}")
+        if self.fill_max_cells < 0:
+            raise ValueError(f"dsm.fill_max_cells must be >= 0, got {self.fill_max_cells}")
+
+
+@dataclass(frozen=True)
+class OrthoSection(OrthoConfig):
+    """The orthophoto (the ortho stage), on the DSM's grid: every field of
+    ``fusion.ortho.OrthoConfig`` (visibility, view weights, blending, exposure) and whether to
+    make it."""
+
+    enabled: bool = True
+    """Write ``OUT/ortho.tif`` (needs the DSM)."""
+
+    @classmethod
+    def _field_prefix(cls) -> str:
+        return "ortho."
 
 
 TLS_FIELDS = ("tls_ca_file", "tls_cert_file", "tls_key_file")
@@ -270,6 +360,8 @@ class RunConfig:
     tile: TileSection = field(default_factory=TileSection)
     fuse: FuseSection = field(default_factory=FuseSection)
     merge: MergeSection = field(default_factory=MergeSection)
+    dsm: DsmSection = field(default_factory=DsmSection)
+    ortho: OrthoSection = field(default_factory=OrthoSection)
     cluster: ClusterSection = field(default_factory=ClusterSection)
 
 
@@ -280,10 +372,17 @@ STAGE_SECTIONS = {
     "config/tile": ("tile",),
     "config/fuse": ("fuse",),
     "config/merge": ("merge",),
+    "config/dsm": ("dsm",),
+    "config/ortho": ("ortho",),
 }
 # How a stage runs, not what it computes (precision and compilation move depth only within the
 # fast path's tested bounds): left out of its fingerprint.
-_UNFINGERPRINTED = {"model": ("checkpoint", "device", "torch_threads", "precision", "compile")}
+_UNFINGERPRINTED = {"model": ("checkpoint", "device", "torch_threads", "precision", "compile"),
+                    "scene": ("crs",)}
+# Fields a later stage's fingerprint covers although their section belongs to another: the CRS
+# sets the ground frame (view bounds are recorded in it); the DSM cell sets the tile edges.
+_ALSO_COVERED = {"config/filter": {"scene": ("crs",)},
+                 "config/tile": {"dsm": ("enabled", "cell_m", "gsd_multiple")}}
 
 
 def stage_config(config: RunConfig, name: str) -> dict:
@@ -298,6 +397,9 @@ def stage_config(config: RunConfig, name: str) -> dict:
         if section == "model" and config.model.estimator != "planesweep":
             values.pop("planesweep")   # settings of an estimator that does not run
         out[section] = values
+    for section, names in _ALSO_COVERED.get(name, {}).items():
+        values = to_dict(getattr(config, section))
+        out[f"{section}:{','.join(names)}"] = {n: values[n] for n in names}
     return out
 
 

@@ -1,6 +1,7 @@
 """``python -m pipeline.demo OUT`` (``make demo``): synthesize a small aerial survey, reconstruct
-it end to end on a local Dask cluster, evaluate the merged cloud against the survey's ground
-truth and print the run's summary and the scores.
+it end to end on a local Dask cluster (cloud, LAZ, DSM, orthophoto, report), evaluate the
+merged cloud, the DSM and the orthophoto against the survey's ground truth, print the run's
+summary and the scores, and write them to ``OUT/run/eval.json`` for the report.
 
 Uses DH-RMVSNet with the shipped weights (``model/weights/d2hc_aerial.pt``) when they exist,
 otherwise the classical plane sweep (and says so). ``OUT/scene`` holds the survey (reused when
@@ -71,7 +72,10 @@ def main(argv: list[str] | None = None) -> int:
     from fusion.metrics import cloud_metrics
     from pipeline.commands.run import format_summary
     from pipeline.config import load_run_config
+    from pipeline.io.atomic import write_text_atomic
     from pipeline.io.ply import read_ply
+    from pipeline.product_eval import evaluate_dsm, evaluate_ortho
+    from pipeline.report import write_report
     from pipeline.runner import run_pipeline
     from pipeline.store import IncompatibleStoreError
 
@@ -105,6 +109,20 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  mean distance: accuracy {metrics['accuracy_mean']:.3f} m, "
           f"completeness {metrics['completeness_mean']:.3f} m")
     (run_dir / "demo_metrics.json").write_text(json.dumps(metrics, indent=1))
+    quality = {"cloud": metrics}
+    if (run_dir / "dsm.tif").is_file():
+        dsm = quality["dsm"] = evaluate_dsm(run_dir / "dsm.tif", scene / "gt_points.ply")
+        print(f"  DSM ({dsm['cell_m']:g} m cells) against the truth rasterised on its grid: RMSE "
+              f"{dsm['rmse_m']:.3f} m, median |error| {dsm['median_abs_m']:.3f} m, "
+              f"{dsm['within_tolerance']:.1%} of cells within 1 GSD, completeness "
+              f"{dsm['completeness']:.1%}")
+    if (run_dir / "ortho.tif").is_file():
+        ortho = quality["ortho"] = evaluate_ortho(run_dir / "ortho.tif", scene,
+                                                  run_dir / "dsm.tif")
+        print(f"  orthophoto against the true one: mean |colour error| {ortho['mae']:.1f} / 255, "
+              f"SSIM {ortho['ssim']:.3f} over {ortho['coverage']:.1%} of the cells")
+    write_text_atomic(run_dir / "eval.json", json.dumps(quality, indent=1))
+    print(f"  report: {write_report(run_dir)}")
     return summary.exit_status
 
 

@@ -60,6 +60,8 @@ def scene_fingerprint(scene: Scene) -> str:
             "none" if t is None else f"{t.source_size}{t.resized_size}{t.crop_origin}{t.size}",
         ]
         h.update(("|".join(fields) + "\n").encode())
+    if scene.world_offset.any():   # outputs move with it (absent: fingerprints of older runs hold)
+        h.update(f"offset|{_floats_text(scene.world_offset)}\n".encode())
     return h.hexdigest()
 
 

@@ -7,6 +7,11 @@ Convention:
     (0, 0). Depth is the camera z coordinate, in scene units. Readers convert every input
     format into this convention once, at the boundary.
 
+Scene coordinates ("world" in every name) are the file's coordinates minus
+``Scene.world_offset``, a whole number of kilometres that ``recentred`` takes out of scenes far
+from the origin (UTM eastings of 500 km, say), so that float32 camera and point arithmetic keeps
+millimetres; outputs in file coordinates add it back in float64.
+
 A ``View`` describes the image *as the network sees it*: ``width`` x ``height`` and ``K`` already
 include any resize and crop (``ImageTransform``) applied when the image is read.
 """
@@ -17,6 +22,9 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
+
+# Scenes whose camera centroid lies farther than this from the origin are recentred.
+RECENTRE_ABOVE_M = 10_000.0
 
 
 @dataclass(frozen=True)
@@ -108,12 +116,22 @@ class Scene:
 
     ``layout`` names the reader that produced it ("blendedmvs", "mvsnet", "colmap").
     ``sparse_points_world`` optionally holds (P, 3) sparse points (COLMAP) for range/selection.
+    ``world_offset`` (3,) float64: file coordinates = scene coordinates + this (see the module
+    docstring; zeros unless ``recentred`` moved the scene).
     """
 
     root: Path
     layout: str
     views: tuple[View, ...]
     sparse_points_world: np.ndarray | None = field(default=None, repr=False)
+    world_offset: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    def __post_init__(self) -> None:
+        offset = np.asarray(self.world_offset, dtype=np.float64)
+        if offset.shape != (3,) or not np.isfinite(offset).all():
+            raise ValueError(f"scene {self.root}: world_offset must be 3 finite numbers, "
+                             f"got {self.world_offset!r}")
+        object.__setattr__(self, "world_offset", offset)
 
     def __len__(self) -> int:
         return len(self.views)
@@ -135,3 +153,30 @@ class Scene:
     def with_views(self, views) -> "Scene":
         """A copy with ``views`` replaced."""
         return replace(self, views=tuple(views))
+
+    def to_file_coordinates(self, points_world: np.ndarray) -> np.ndarray:
+        """(..., 3) scene points -> (..., 3) float64 file coordinates (adds ``world_offset``)."""
+        return np.asarray(points_world, dtype=np.float64) + self.world_offset
+
+    def recentred(self, max_abs_m: float = RECENTRE_ABOVE_M) -> "Scene":
+        """This scene moved by a whole number of kilometres when its camera centroid lies
+        farther than ``max_abs_m`` from the origin along some axis (else itself).
+
+        The shift ``s`` joins ``world_offset``; each ``cam_from_world`` becomes
+        ``cam_from_world @ translate(s)`` (t' = t + R s, in float64) and the sparse points move
+        by -s. Depth, the images and the pairs are unchanged.
+        """
+        if not self.views:
+            return self
+        centroid = np.mean([v.center_world for v in self.views], axis=0)
+        if np.abs(centroid).max() <= max_abs_m:
+            return self
+        shift = np.round(centroid / 1000.0) * 1000.0
+        views = []
+        for view in self.views:
+            T = view.cam_from_world.copy()
+            T[:3, 3] = T[:3, 3] + T[:3, :3] @ shift
+            views.append(view.with_(cam_from_world=T))
+        sparse = None if self.sparse_points_world is None else self.sparse_points_world - shift
+        return replace(self, views=tuple(views), sparse_points_world=sparse,
+                       world_offset=self.world_offset + shift)

@@ -72,6 +72,10 @@ STAGES = (
     StageSpec("tile", "run", ("config/tile",)),
     StageSpec("fuse", "tile", ("config/fuse",)),
     StageSpec("merge", "run", ("config/merge",)),
+    # keys: tile ids, and "mosaic" for the raster of the whole scene
+    StageSpec("dsm", "tile", ("config/dsm",)),
+    StageSpec("ortho", "tile", ("config/ortho",)),
+    StageSpec("report", "run", ()),
 )
 STAGE_NAMES = tuple(s.name for s in STAGES)
 FINGERPRINT_NAMES = tuple(n for s in STAGES for n in s.inputs)
@@ -196,6 +200,7 @@ class RunStore:
             store._create(num_views, height, width, fingerprints, config)
             return store
         store._check_layout(num_views, height, width)
+        store._adopt_new_stages(fingerprints)
         invalid = store.check_compatible(fingerprints)
         if restart_from is not None:
             store.restart_from(restart_from, fingerprints, config)
@@ -288,6 +293,15 @@ class RunStore:
             if changed:
                 out[spec.name] = changed
         return out
+
+    def _adopt_new_stages(self, fingerprints: dict) -> None:
+        """Record the fingerprints of stages that a store made by an older d2hc does not know
+        (they never ran there, so nothing of theirs can be stale)."""
+        recorded = self.recorded_fingerprints()
+        new = [s for s in STAGES if s.name not in recorded]
+        if new:
+            recorded.update({s.name: {n: fingerprints[n] for n in s.inputs} for s in new})
+            self._open_group().attrs.update({"stages": recorded})
 
     def check_compatible(self, fingerprints: dict) -> list[str]:
         """Stages the new fingerprints invalidate: the first changed stage and all later ones."""

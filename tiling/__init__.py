@@ -5,10 +5,11 @@ Pure numpy, no I/O.
 
 from tiling.assign import ViewTileAssignment, assign_views_to_tiles
 from tiling.ground import GroundFrame, estimate_up, ground_bounds, ground_frame_from_cameras
-from tiling.grid import TileGrid, TilingConfig, plan_tile_grid, tile_size_for_target
+from tiling.grid import TileGrid, TilingConfig, align_grid, plan_tile_grid, tile_size_for_target
+from tiling.product_frame import ProductFrame, crs_ground_frame
 
 __all__ = [
-    "GroundFrame", "TileGrid", "TilingConfig", "ViewTileAssignment", "assign_views_to_tiles",
-    "estimate_up", "ground_bounds", "ground_frame_from_cameras", "plan_tile_grid",
-    "tile_size_for_target",
+    "GroundFrame", "ProductFrame", "TileGrid", "TilingConfig", "ViewTileAssignment",
+    "align_grid", "assign_views_to_tiles", "crs_ground_frame", "estimate_up", "ground_bounds",
+    "ground_frame_from_cameras", "plan_tile_grid", "tile_size_for_target",
 ]

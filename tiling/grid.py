@@ -263,3 +263,21 @@ def plan_tile_grid(frame: GroundFrame, config: TilingConfig, view_bounds_uv: np.
             raise ValueError("plan_tile_grid: target_points_per_tile needs per-view point counts")
         size = tile_size_for_target(view_point_counts, bounds, config.target_points_per_tile)
     return TileGrid.covering(frame, union, size, config.halo_m)
+
+
+def align_grid(grid: TileGrid, cell_m: float, lattice_offset_uv=(0.0, 0.0)) -> TileGrid:
+    """``grid`` with its edges moved onto a raster lattice, so that every raster cell lies in
+    exactly one tile core.
+
+    The lattice has edges at ``k * cell_m - lattice_offset_uv`` in ground (u, v) (edges at
+    multiples of ``cell_m`` in coordinates that are ground + ``lattice_offset_uv``). The tile
+    side becomes the next multiple of ``cell_m`` and the origin moves down onto the lattice
+    (the outer cores reach to infinity, so every point still has its tile).
+    """
+    if not (np.isfinite(cell_m) and cell_m > 0):
+        raise ValueError(f"align_grid: cell_m must be positive, got {cell_m!r}")
+    size = float(np.ceil(grid.tile_size_m / cell_m - 1e-9) * cell_m)
+    offset = np.asarray(lattice_offset_uv, dtype=np.float64)
+    origin = np.floor((np.asarray(grid.origin_uv) + offset) / cell_m) * cell_m - offset
+    return TileGrid(grid.frame, (float(origin[0]), float(origin[1])), size, grid.num_rows,
+                    grid.num_cols, grid.halo_m)

@@ -1,9 +1,12 @@
-"""``d2hc eval PRED.ply GT.ply``: point-cloud precision / recall / F-score and mean distances.
+"""``d2hc eval PRED.ply GT.ply``: point-cloud precision / recall / F-score and mean distances;
+``d2hc eval --dsm OUT/dsm.tif GT.ply``: the DSM against the ground-truth cloud rasterised on its
+grid; ``--ortho OUT/ortho.tif --synth SCENE``: the orthophoto against the generator's truth.
 
-Prints one JSON object on stdout (``fusion.metrics.cloud_metrics`` plus the inputs, the same
-keys whatever the flags); with
-``--plot OUT.png`` also draws precision and recall against the distance threshold (the Tanks and
-Temples curve, prediction downsampled at the smallest tau / 2).
+Prints one JSON object on stdout: with PRED.ply, ``fusion.metrics.cloud_metrics`` plus the
+inputs (the same keys whatever the flags), and the keys ``dsm`` and ``ortho`` for those
+evaluations. ``--plot OUT.png`` also draws precision and recall against the distance threshold
+(the Tanks and Temples curve, prediction downsampled at the smallest tau / 2). ``--write FILE``
+writes ``{"cloud": ..., "dsm": ..., "ortho": ...}`` (what was evaluated) for ``d2hc report``.
 """
 
 from __future__ import annotations
@@ -26,8 +29,21 @@ def register(subparsers) -> None:
         "eval", help="compare a point cloud with a ground-truth cloud",
         description="Tanks-and-Temples precision / recall / F-score at each tau and DTU-style "
                     "accuracy / completeness mean distances; JSON on stdout.")
-    parser.add_argument("pred", type=Path, metavar="PRED.ply", help="reconstructed point cloud")
-    parser.add_argument("gt", type=Path, metavar="GT.ply", help="ground-truth point cloud")
+    parser.add_argument("clouds", type=Path, nargs="*", metavar="PRED.ply GT.ply",
+                        help="reconstructed and ground-truth point clouds (with --dsm, the "
+                             "ground truth alone is enough)")
+    parser.add_argument("--dsm", type=Path, metavar="DSM.tif",
+                        help="also evaluate this DSM against GT.ply rasterised on its grid")
+    parser.add_argument("--gsd", type=float, metavar="M",
+                        help="ground sample distance for the DSM's within-1-GSD share (default: "
+                             "synth_meta.json beside GT.ply, else the DSM's tag)")
+    parser.add_argument("--ortho", type=Path, metavar="ORTHO.tif",
+                        help="also evaluate this orthophoto against the true one of --synth")
+    parser.add_argument("--synth", type=Path, metavar="SCENE",
+                        help="the d2hc synth scene folder the run was made of (for --ortho)")
+    parser.add_argument("--write", type=Path, metavar="FILE.json",
+                        help="also write the results as {cloud, dsm, ortho} (e.g. OUT/eval.json, "
+                             "which d2hc report shows)")
     parser.add_argument("--tau", type=float, nargs="+", metavar="T",
                         help="distance thresholds in scene units (default: 1, 2 and 4 times the "
                              "ground truth's median point spacing)")
@@ -60,16 +76,31 @@ def plot_curve(path: Path, curve: dict, taus: list[float], title: str) -> None:
     plt.close(fig)
 
 
-def run(args: argparse.Namespace) -> int:
-    """Evaluate ``args.pred`` against ``args.gt``; prints JSON, returns 0."""
+def _inputs(args: argparse.Namespace) -> tuple[Path | None, Path | None]:
+    """(PRED.ply or None, GT.ply or None) from the positional arguments and flags."""
+    clouds = list(args.clouds)
+    if len(clouds) > 2:
+        raise ValueError(f"eval: at most two clouds (PRED.ply GT.ply), got {len(clouds)}")
+    if args.ortho is not None and args.synth is None:
+        raise ValueError("eval --ortho needs --synth SCENE (the generated scene of the run)")
+    if args.dsm is None and args.ortho is None and len(clouds) != 2:
+        raise ValueError("eval: give PRED.ply and GT.ply (or --dsm DSM.tif GT.ply)")
+    if args.dsm is not None and not clouds:
+        raise ValueError("eval --dsm needs the ground-truth cloud GT.ply")
+    if len(clouds) == 2:
+        return clouds[0], clouds[1]
+    return None, clouds[0] if clouds else None
+
+
+def _cloud_metrics(args: argparse.Namespace, pred_path: Path, gt_path: Path) -> dict:
     from fusion.metrics import cloud_metrics, median_point_spacing, precision_recall_curve
     from pipeline.io.ply import read_ply
 
-    pred, gt = read_ply(args.pred).points, read_ply(args.gt).points
+    pred, gt = read_ply(pred_path).points, read_ply(gt_path).points
     if len(pred) == 0:
-        raise ValueError(f"{args.pred}: the predicted cloud has no points")
+        raise ValueError(f"{pred_path}: the predicted cloud has no points")
     if len(gt) < 2:
-        raise ValueError(f"{args.gt}: the ground-truth cloud needs at least 2 points")
+        raise ValueError(f"{gt_path}: the ground-truth cloud needs at least 2 points")
     if args.tau:
         taus, tau_source = sorted(args.tau), "given"
     else:
@@ -79,12 +110,34 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--tau values must be positive, got {taus}")
     log.info("evaluating %d predicted against %d ground-truth points at tau %s",
              len(pred), len(gt), taus)
-    out = {"pred": str(args.pred), "gt": str(args.gt), "tau_source": tau_source,
+    out = {"pred": str(pred_path), "gt": str(gt_path), "tau_source": tau_source,
            "max_dist": args.max_dist, "plot": str(args.plot) if args.plot else None,
            **cloud_metrics(pred, gt, taus, max_dist=args.max_dist)}
     if args.plot:
         thresholds = np.linspace(0, 2 * max(taus), 101)[1:]
         curve = precision_recall_curve(pred, gt, voxel_size=min(taus) / 2, thresholds=thresholds)
-        plot_curve(args.plot, curve, taus, f"{args.pred.name} vs {args.gt.name}")
+        plot_curve(args.plot, curve, taus, f"{pred_path.name} vs {gt_path.name}")
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    """Evaluate what the arguments name; prints JSON, returns 0."""
+    from pipeline.io.atomic import write_text_atomic
+    from pipeline.product_eval import evaluate_dsm, evaluate_ortho
+
+    pred_path, gt_path = _inputs(args)
+    out, parts = {}, {}
+    if pred_path is not None:
+        out = parts["cloud"] = _cloud_metrics(args, pred_path, gt_path)
+    if args.dsm is not None:
+        log.info("evaluating the DSM %s against %s", args.dsm, gt_path)
+        out["dsm"] = parts["dsm"] = evaluate_dsm(args.dsm, gt_path, args.gsd)
+    if args.ortho is not None:
+        log.info("evaluating the orthophoto %s against the truth of %s", args.ortho, args.synth)
+        out["ortho"] = parts["ortho"] = evaluate_ortho(args.ortho, args.synth, args.dsm)
+    if args.write:
+        cloud = {k: v for k, v in parts.get("cloud", {}).items() if k not in ("dsm", "ortho")}
+        write_text_atomic(args.write, json.dumps({**parts, "cloud": cloud} if cloud else parts,
+                                                 indent=1))
     print(json.dumps(out, indent=2))
     return 0

@@ -73,8 +73,10 @@ def format_summary(summary: RunSummary) -> str:
         lines.append(f"  {s.stage:<7}{f'{s.done}/{total}':>12}{s.failed:>8}{s.computed:>10}"
                      f"{s.skipped:>9}{s.wall_s:>9.1f}{s.task_s:>9.1f}")
     out = summary.out
-    lines.append(f"  outputs: {summary.merged or '(no merged cloud yet)'}; tiles {out / 'tiles'}; "
-                 f"maps {out / 'store.zarr'}; config {out / 'config.yaml'}")
+    products = [p.name for p in summary.products]
+    lines.append(f"  products in {out}: {', '.join(products) or '(none yet)'}")
+    lines.append(f"  also: tiles {out / 'tiles'}; maps {out / 'store.zarr'}; "
+                 f"config {out / 'config.yaml'}")
     if summary.complete:
         lines.append("  complete")
     else:

@@ -2,8 +2,9 @@
 
 Layouts, tried in this order: BlendedMVS, MVSNet / Tanks and Temples, COLMAP sparse model.
 Every reader converts to the one convention of ``pipeline/scene.py`` (OpenCV
-``cam_from_world``, K with integer pixel centres); ``read_scene`` then sizes the views for the
-network with ``pipeline.sizing.fit_scene``.
+``cam_from_world``, K with integer pixel centres); ``read_scene`` then moves scenes far from
+the origin near it (``Scene.recentred``) and sizes the views for the network with
+``pipeline.sizing.fit_scene``.
 """
 
 from __future__ import annotations
@@ -52,4 +53,4 @@ def read_scene(path: str | os.PathLike, work_dir: str | os.PathLike | None = Non
         scene = read_colmap(path, work_dir=work_dir)
     else:
         scene = read_mvsnet_layout(path, BLENDEDMVS if layout == BLENDEDMVS.name else MVSNET)
-    return fit_scene(scene, max_size=max_size, multiple=multiple)
+    return fit_scene(scene.recentred(), max_size=max_size, multiple=multiple)

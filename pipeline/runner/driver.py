@@ -6,13 +6,18 @@ Phases, each planned from what the store says is done, then executed (``execute`
 2. infer + filter, in one graph (a filter task waits for its views' and neighbours' infer).
 3. tile: one task cuts the ground plane and assigns views to tiles (``OUT/tiles.json``).
 4. fuse: one task per tile with views; each writes ``OUT/tiles/<id>.ply``.
-5. merge: one task streams the tiles into ``OUT/merged.ply``.
+5. merge: one task streams the tiles into ``OUT/merged.ply``, then ``OUT/merged.laz``.
+6. dsm: per tile, the cells of the raster in its core; then the mosaic ``OUT/dsm.tif``.
+7. ortho: the same for ``OUT/ortho.tif``, on the DSM.
+8. report: ``OUT/report.html``, whenever the run computed something.
 
 Results downstream of work redone in this run are cleared first: a filter redone means the
-tile plan (and so fuse and merge) is redone; a fuse redone means merge is redone. A view whose
-filter ran without some neighbours' depth (their infer had failed) is filtered again once
-those neighbours are retried. The driver writes ``OUT/run.json`` (state, times; read by
-``d2hc status``) and refuses to start while another live driver holds the folder.
+tile plan (and so fuse and merge) is redone; a fuse redone means merge and the rasters are
+redone; a DSM redone means the orthophoto is redone. A view whose filter ran without some
+neighbours' depth (their infer had failed) is filtered again once those neighbours are
+retried. The driver writes ``OUT/run.json`` (state, times; read by ``d2hc status``), appends
+each finished task's report to ``OUT/tasks.jsonl``, and refuses to start while another live
+driver holds the folder.
 """
 
 from __future__ import annotations
@@ -24,13 +29,13 @@ import os
 import socket
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from configs.loader import to_dict
-from pipeline.config import STAGE_SECTIONS, RunConfig, config_yaml, stage_config
+from pipeline.config import STAGE_SECTIONS, RunConfig, config_yaml, crs_wkt, stage_config
 from pipeline.fingerprint import config_fingerprint, file_fingerprint, scene_fingerprint
 from pipeline.disk import (RunFolderError, check_run_folder, disk_error_message, folder_bytes,
                            is_disk_error, run_bytes_estimate, warn_if_short_of_space)
@@ -39,14 +44,17 @@ from pipeline.runner import cluster as clusters
 from pipeline.runner import plan as planning
 from pipeline.runner.execute import DependencyFailed, Outcome, Progress, run_in_process, run_on_dask
 from pipeline.runner.tasks import RunContext, TaskReport
-from pipeline.runner.tileplan import read_tile_plan, tile_keys_path, tile_path
+from pipeline.runner.tileplan import (GAINS_KEY, MOSAIC_KEY, ORTHO_GAINS, RASTER_DIR,
+                                     raster_products, read_tile_plan, stage_totals,
+                                     tile_keys_path, tile_path)
 from pipeline.scene import Scene
 from pipeline.store import STAGE_NAMES, FailureRecord, RunStore
-from tiling import ground_frame_from_cameras
+from tiling import ProductFrame, crs_ground_frame, ground_frame_from_cameras
 
 log = logging.getLogger("d2hc.run")
 
 RUN_STATE_FILE = "run.json"
+TASK_LOG_FILE = "tasks.jsonl"
 CONFIG_FILE = "config.yaml"
 WORK_DIR = "work"
 # Exit statuses of ``d2hc run`` (also in the command's help).
@@ -90,6 +98,14 @@ class RunSummary:
     @property
     def exit_status(self) -> int:
         return EXIT_COMPLETE if self.complete else EXIT_INCOMPLETE
+
+    @property
+    def products(self) -> list[Path]:
+        """The product files the run folder holds now: clouds, rasters, report."""
+        names = [f"{Path(self.merged.name).stem}.{f}" for f in ("ply", "laz", "las")] \
+            if self.merged else []
+        names += ["dsm.tif", "ortho.tif", "report.html"]
+        return [self.out / n for n in names if (self.out / n).is_file()]
 
 
 # --- preparing the run folder -------------------------------------------------------------------
@@ -203,11 +219,17 @@ def prepare_run(scene_path: str | os.PathLike, out: str | os.PathLike, config: R
                                     restart_from=restart_from)
     write_text_atomic(out / CONFIG_FILE, "# resolved config of the last d2hc run in this folder\n"
                        + config_yaml(config))
-    frame = ground_frame_from_cameras(np.stack([v.cam_from_world for v in scene.views]),
-                                      method=config.ground.up_method)
+    cameras = np.stack([v.cam_from_world for v in scene.views])
+    if config.scene.crs is None:
+        frame = ground_frame_from_cameras(cameras, method=config.ground.up_method)
+        products = ProductFrame.build(frame, scene.world_offset, None)
+    else:  # the scene is in the CRS: its Z is up
+        frame = crs_ground_frame(cameras)
+        products = ProductFrame.build(frame, scene.world_offset, crs_wkt(config.scene.crs))
     ctx = RunContext(out=str(out), scene_path=str(scene_path), work_dir=str(work_dir),
                      scene_fingerprint=prints["scene"], checkpoint_fingerprint=checkpoint,
-                     ground_frame=frame.to_dict(), config=config)
+                     ground_frame=frame.to_dict(), product_frame=products.to_dict(),
+                     config=config)
     return PreparedRun(store, scene, ctx, resumed)
 
 
@@ -219,6 +241,23 @@ class _Phases:
         self.run, self.client, self.progress = run, client, progress
         self.reports: list[TaskReport] = []
         self.stats: dict[str, dict] = {}
+        self.started = time.time()
+
+    def _log_task(self, report: TaskReport) -> None:
+        """One line of ``OUT/tasks.jsonl`` per finished task (the report's timeline); a line
+        lost to a full disk is only logged."""
+        line = json.dumps({**asdict(report), "run_started_unix": self.started})
+        try:
+            with open(Path(self.run.ctx.out) / TASK_LOG_FILE, "a") as f:
+                f.write(line + "\n")
+        except OSError as exc:
+            log.warning("could not append to %s: %s", TASK_LOG_FILE, exc)
+
+    @property
+    def computed_anything(self) -> bool:
+        """Whether a stage (not a read-back check) computed a key in this run."""
+        return any(entry["computed"] for stage, entry in self.stats.items()
+                   if not stage.startswith("verify_"))
 
     def execute(self, tasks: Sequence, totals: dict[str, tuple[int, int]]) -> list[Outcome]:
         if not tasks:
@@ -246,6 +285,7 @@ class _Phases:
                                               "task_s": 0.0})
         if outcome.report is not None:
             self.reports.append(outcome.report)
+            self._log_task(outcome.report)
             entry["computed"] += len(outcome.report.computed)
             entry["skipped"] += len(outcome.report.skipped)
             entry["task_s"] += outcome.report.seconds
@@ -270,6 +310,7 @@ def _view_totals(store: RunStore, stages: Sequence[str]) -> dict[str, tuple[int,
 
 def _verify(phases: _Phases) -> None:
     """Phase 1: chunks of done views read back; tile files and the merged cloud checked."""
+    from pipeline.io.las import read_las_point_count
     from pipeline.io.ply_merge import read_ply_header
 
     run = phases.run
@@ -289,6 +330,13 @@ def _verify(phases: _Phases) -> None:
             return False
         return count == (store.done_record(stage, key) or {}).get("num_points")
 
+    def las_matches(path: Path, stage: str, key: str) -> bool:
+        try:
+            count = read_las_point_count(path)
+        except (OSError, ValueError):
+            return False
+        return count == (store.done_record(stage, key) or {}).get("num_points")
+
     def keys_match(tile_id: str) -> bool:                      # one merge key per point
         try:
             keys = np.load(tile_keys_path(run.ctx.out, tile_id), mmap_mode="r")
@@ -302,10 +350,25 @@ def _verify(phases: _Phases) -> None:
             log.warning("tile %s: its PLY or merge keys are missing or damaged; it is fused again",
                         tile_id)
             store.forget("fuse", tile_id)
-    merged = Path(run.ctx.out) / run.ctx.config.merge.file_name
-    if store.is_done("merge", "run") and not ply_matches(merged, "merge", "run"):
-        log.warning("%s is missing or damaged; it is merged again", merged)
-        store.forget("merge", "run")
+    if store.is_done("merge", "run"):
+        for fmt, path in run.ctx.config.merge.paths(run.ctx.out).items():
+            if fmt == "ply" and "ply" not in run.ctx.config.merge.formats:
+                continue
+            if not (ply_matches(path, "merge", "run") if fmt == "ply"
+                    else las_matches(path, "merge", "run")):
+                log.warning("%s is missing or damaged; it is merged again", path)
+                store.restart_from("merge")
+                break
+    if store.is_done("ortho", GAINS_KEY) and not (Path(run.ctx.out) / RASTER_DIR
+                                                  / ORTHO_GAINS).is_file():
+        log.warning("the orthophoto's exposure gains are missing; the orthophoto is made again")
+        store.restart_from("ortho")
+    for stage in ("dsm", "ortho"):
+        products = raster_products(run.ctx.out, stage)
+        if store.is_done(stage, MOSAIC_KEY) and not all(p.is_file() for p in products):
+            log.warning("the %s products %s are missing; they are made again", stage,
+                        ", ".join(p.name for p in products))
+            store.forget(stage, MOSAIC_KEY)
 
 
 def _view_phase(phases: _Phases) -> None:
@@ -355,6 +418,42 @@ def _tile_phases(phases: _Phases) -> None:
         phases.execute(planning.plan_merge(ctx, plan, planning.run_token()), {"merge": (0, 1)})
 
 
+def _raster_phases(phases: _Phases) -> None:
+    """Phases 6 and 7: dsm and ortho, each its tiles then its mosaic. A DSM redone means the
+    orthophoto (which lies on it) is redone."""
+    run = phases.run
+    store, ctx = run.store, run.ctx
+    plan = read_tile_plan(ctx.out)
+    if not store.is_done("merge", "run") or plan is None or plan.raster is None:
+        return
+    for stage in ("dsm", "ortho") if ctx.config.ortho.enabled else ("dsm",):
+        done = set(store.done_keys(stage))
+        pending = [t for t in plan.tiles if t.id not in done]
+        gains = stage == "ortho" and GAINS_KEY not in done
+        if gains:                       # every tile divides out the gains
+            store.restart_from("ortho")
+            pending = list(plan.tiles)
+        if pending or MOSAIC_KEY not in done:
+            store.forget(stage, MOSAIC_KEY)
+            if stage == "dsm":
+                store.restart_from("ortho")
+            total = len(plan.tiles) + (2 if stage == "ortho" else 1)
+            phases.execute(planning.plan_rasters(ctx, stage, plan, pending, gains,
+                                                 planning.run_token()),
+                           {stage: (total - len(pending) - 1 - gains, total)})
+        if not store.is_done(stage, MOSAIC_KEY):
+            return
+
+
+def _report_phase(phases: _Phases) -> None:
+    """Phase 8: ``OUT/report.html``, again whenever this run computed something."""
+    store = phases.run.store
+    if phases.computed_anything or not store.is_done("report", "run"):
+        store.forget("report", "run")
+        phases.execute(planning.plan_report(phases.run.ctx, planning.run_token()),
+                       {"report": (0, 1)})
+
+
 @contextlib.contextmanager
 def _client_for(config: RunConfig, client):
     if client is not None:
@@ -372,8 +471,7 @@ def summarize(run: PreparedRun, phases: _Phases | None, elapsed_s: float,
     store, ctx = run.store, run.ctx
     plan = read_tile_plan(ctx.out) if store.is_done("tile", "run") else None
     num_views, height, width = store.shape
-    totals = {"infer": num_views, "filter": num_views, "tile": 1,
-              "fuse": None if plan is None else len(plan.tiles), "merge": 1}
+    totals = stage_totals(num_views, plan, store.config)
     stats = phases.stats if phases else {}
     stages = []
     for stage, done, failed, _ in store.summary():
@@ -382,7 +480,8 @@ def summarize(run: PreparedRun, phases: _Phases | None, elapsed_s: float,
                                  s.get("skipped", 0), s.get("wall_s", 0.0), s.get("task_s", 0.0)))
     complete = all(s.total is not None and s.done == s.total for s in stages)
     merge_record = store.done_record("merge", "run") if store.is_done("merge", "run") else None
-    merged = Path(ctx.out) / ctx.config.merge.file_name if merge_record else None
+    merge = ctx.config.merge
+    merged = merge.paths(ctx.out)[merge.formats[0]] if merge_record else None
     return RunSummary(out=Path(ctx.out), scene=Path(ctx.scene_path), num_views=num_views,
                       height=height, width=width, stages=tuple(stages),
                       num_tiles=0 if plan is None else len(plan.tiles),
@@ -439,6 +538,8 @@ def _run_pipeline(scene_path, out, config, restart_from, client, progress, clock
                 _verify(phases)
             _view_phase(phases)
             _tile_phases(phases)
+            _raster_phases(phases)
+            _report_phase(phases)
         summary = summarize(run, phases, time.perf_counter() - clock, scheduler)
         state.update({"state": "complete" if summary.complete else "incomplete",
                       "finished_unix": time.time(),

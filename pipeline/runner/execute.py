@@ -110,14 +110,16 @@ def run_on_dask(client, tasks: Sequence[Task], progress: Progress | None = None,
         futures[task.key] = future
         task_of[future.key] = task
     outcomes = []
+
+    def lost(what: str) -> SchedulerLost:
+        return SchedulerLost(f"lost the Dask scheduler {_address(client)}: {what} (client "
+                             f"{client.status}); the finished work in OUT is kept, run the same "
+                             "command again to resume once a scheduler is up")
     try:
         for future in as_completed(list(futures.values())):
             task = task_of[future.key]
             if future.status == "cancelled":
-                raise SchedulerLost(
-                    f"lost the Dask scheduler {_address(client)}: task {task.key} came back "
-                    f"cancelled (client {client.status}); the finished work in OUT is kept, run "
-                    "the same command again to resume once a scheduler is up")
+                raise lost(f"task {task.key} came back cancelled")
             if future.status == "finished":
                 outcomes.append(Outcome(task, future.result(), None, time.time()))
             else:
@@ -128,11 +130,16 @@ def run_on_dask(client, tasks: Sequence[Task], progress: Progress | None = None,
                 outcomes.append(Outcome(task, None, error or RuntimeError(future.status),
                                         time.time()))
             progress.advance(task.stage, len(task.items))
-    except BaseException:
+    except BaseException as exc:
         try:
             client.cancel(list(futures.values()))
         except Exception:          # a client whose scheduler is gone cannot cancel
             log.debug("could not cancel the remaining tasks", exc_info=True)
+        if isinstance(exc, Exception) and not isinstance(exc, SchedulerLost) \
+                and client.status != "running":
+            # the connection broke while results were being fetched (a closed comm, a
+            # cancelled wait): the same lost scheduler, seen from another call
+            raise lost(f"{type(exc).__name__} while collecting results") from exc
         raise
     finally:
         futures.clear()

@@ -7,7 +7,7 @@ and returns a ``TaskReport`` (``pipeline.runner.tasks``). Tasks carry view indic
 
 The view stages are planned from the scene and what the store has done (``plan_view_stages``);
 the tile-keyed stages only once the tile stage has cut the ground into tiles
-(``plan_fuse``, ``plan_merge``).
+(``plan_fuse``, ``plan_merge``, ``plan_rasters``), and the report last.
 """
 
 from __future__ import annotations
@@ -15,8 +15,9 @@ from __future__ import annotations
 import uuid
 from collections.abc import Sequence
 
-from pipeline.runner import stages
+from pipeline.runner import raster_stages, stages
 from pipeline.runner.tasks import RunContext, Task
+from pipeline.runner.tileplan import GAINS_KEY, MOSAIC_KEY
 from pipeline.scene import Scene
 
 
@@ -92,3 +93,31 @@ def plan_merge(ctx: RunContext, tile_plan, token: str) -> list[Task]:
 
     return [Task(_key("merge", "run", token), "merge", ("run",), stages.merge_task,
                  (ctx, tuple(t.id for t in tile_plan.tiles)))]
+
+
+def plan_rasters(ctx: RunContext, stage: str, tile_plan, tiles: Sequence, gains: bool,
+                 token: str) -> list[Task]:
+    """Tasks of a raster stage ("dsm" or "ortho"): (ortho, with ``gains``) the scene's exposure
+    gains first, one task per ``tiles`` entry after them, then the mosaic of every tile of
+    ``tile_plan`` after those."""
+    tasks, first = [], ()
+    if stage == "ortho" and gains:
+        views = tuple(v for t in tile_plan.tiles for v in t.views)
+        tasks.append(Task(_key(stage, GAINS_KEY, token), stage, (GAINS_KEY,),
+                          raster_stages.ortho_gains_task, (ctx, tuple(sorted(set(views))))))
+        first = (tasks[0].key,)
+    tile_func = raster_stages.dsm_task if stage == "dsm" else raster_stages.ortho_task
+    tiles = [Task(_key(stage, t.id, token), stage, (t.id,), tile_func, (ctx, t.id), first)
+             for t in tiles]
+    mosaic_func = (raster_stages.dsm_mosaic_task if stage == "dsm"
+                   else raster_stages.ortho_mosaic_task)
+    mosaic = Task(_key(stage, MOSAIC_KEY, token), stage, (MOSAIC_KEY,), mosaic_func,
+                  (ctx, tuple(t.id for t in tile_plan.tiles)), first + tuple(t.key for t in tiles))
+    return tasks + tiles + [mosaic]
+
+
+def plan_report(ctx: RunContext, token: str) -> list[Task]:
+    """The report task (``OUT/report.html``)."""
+
+    return [Task(_key("report", "run", token), "report", ("run",), raster_stages.report_task,
+                 (ctx,))]

@@ -19,6 +19,7 @@ import io
 import logging
 import os
 import resource
+import shutil
 import socket
 import threading
 import time
@@ -36,11 +37,13 @@ from pipeline.fingerprint import config_fingerprint, scene_fingerprint
 from pipeline.runner.tasks import RunContext, TaskReport
 from pipeline.inference import relative_depth_step
 from pipeline.io.atomic import write_bytes_atomic
-from pipeline.runner.tileplan import (TILE_DIR, TileEntry, TilePlan, tile_keys_path, tile_path,
-                                     write_tile_plan)
+from pipeline.runner.tileplan import (RASTER_DIR, TILE_DIR, TileEntry, TilePlan, raster_products,
+                                     tile_keys_path, tile_path, write_tile_plan)
 from pipeline.scene import Scene
 from pipeline.store import RunStore
-from tiling import (GroundFrame, TileGrid, assign_views_to_tiles, ground_bounds, plan_tile_grid)
+from tiling import (GroundFrame, ProductFrame, TileGrid, align_grid, assign_views_to_tiles,
+                    ground_bounds, plan_tile_grid)
+from tiling.raster import RasterGrid
 
 log = logging.getLogger(__name__)
 
@@ -203,7 +206,8 @@ def filter_view(ctx: RunContext, store: RunStore, scene: Scene, v: int) -> tuple
 
 def filter_task(ctx: RunContext, views: tuple[int, ...], *after) -> TaskReport:
     """Consistency-filter ``views`` (arrays filtered_depth, mask, c_geo, num_consistent, ground
-    bounds and point count); the done marker lists the neighbours that had no depth."""
+    bounds and point count); the done marker lists the neighbours that had no depth and holds
+    the median depth of the kept pixels (None when none is kept)."""
     started, clock = time.time(), time.perf_counter()
     store, scene = RunStore(ctx.out), worker_scene(ctx)
     computed, skipped, failed, points = [], [], [], 0
@@ -213,8 +217,10 @@ def filter_task(ctx: RunContext, views: tuple[int, ...], *after) -> TaskReport:
             continue
         try:
             arrays, missing = filter_view(ctx, store, scene, v)
-            store.write_view("filter", v, info={"label": scene.views[v].name,
-                                                "missing_neighbors": missing}, **arrays)
+            kept = arrays["filtered_depth"][arrays["mask"]]
+            store.write_view("filter", v, info={
+                "label": scene.views[v].name, "missing_neighbors": missing,
+                "median_depth": float(np.median(kept)) if len(kept) else None}, **arrays)
             computed.append(v)
             points += int(arrays["num_points"])
         except Exception as exc:
@@ -240,8 +246,39 @@ def verify_task(ctx: RunContext, stage: str, views: tuple[int, ...], *after) -> 
 
 
 # --- tile -------------------------------------------------------------------------------------
+def median_gsd_m(store: RunStore, scene: Scene, views) -> float | None:
+    """The median ground sample distance of ``views``: median kept depth / focal length (the
+    middle of the depth range for views filtered by an older d2hc); None when none has one."""
+    gsds = []
+    for v in views:
+        view = scene.views[v]
+        depth = (store.done_record("filter", v) or {}).get("median_depth")
+        if depth is None and view.depth_min and view.depth_max:
+            depth = 0.5 * (view.depth_min + view.depth_max)
+        if depth:
+            gsds.append(depth / (0.5 * (view.K[0, 0] + view.K[1, 1])))
+    return float(np.median(gsds)) if gsds else None
+
+
+def raster_cell_m(ctx: RunContext, store: RunStore, scene: Scene, views) -> float:
+    """The DSM cell: ``dsm.cell_m``, else ``dsm.gsd_multiple`` x the median ground sample
+    distance of ``views``, rounded to two significant digits."""
+    dsm = ctx.config.dsm
+    if dsm.cell_m is not None:
+        return float(dsm.cell_m)
+    gsd = median_gsd_m(store, scene, views)
+    if gsd is None:
+        raise ValueError("dsm: no view has a depth to take the ground sample distance from; "
+                         "set dsm.cell_m")
+    return float(f"{dsm.gsd_multiple * gsd:.2g}")
+
+
 def make_tile_plan(ctx: RunContext, store: RunStore) -> TilePlan:
-    """Grid and view-to-tile assignment from the bounds of the views the filter stage holds."""
+    """Grid and view-to-tile assignment from the bounds of the views the filter stage holds.
+
+    With the DSM on, the tile edges lie on the edges of the raster's cells (``align_grid``) and
+    the plan holds the raster: the cells covering the views' bounds, in product coordinates.
+    """
     views = store.done_keys("filter")
     bounds = np.stack([store.read("ground_bounds", v) for v in views]) if views \
         else np.zeros((0, 4))
@@ -252,7 +289,19 @@ def make_tile_plan(ctx: RunContext, store: RunStore) -> TilePlan:
     frame = GroundFrame.from_dict(ctx.ground_frame)
     # views whose filter kept no point have no bounds (NaN): they shape no tile
     grid = plan_tile_grid(frame, ctx.config.tile.tiling(), bounds[with_points], counts[with_points])
+    raster = None
+    if ctx.config.dsm.enabled:
+        products = ProductFrame.from_dict(ctx.product_frame)
+        cell = raster_cell_m(ctx, store, worker_scene(ctx), [v for v, w in zip(views, with_points)
+                                                             if w])
+        grid = align_grid(grid, cell, products.offset[:2])
+        kept = bounds[with_points]
+        union = np.concatenate([kept[:, :2].min(axis=0), kept[:, 2:].max(axis=0)])
+        raster = RasterGrid.covering(products.uv_to_xy(union), cell)
     bounds = np.where(with_points[:, None], bounds, np.nan)
+    voxel = ctx.config.fuse.voxel_size_m
+    if voxel is not None:   # a point goes to the tile of its voxel's centre, up to a voxel away
+        bounds = bounds + np.array([-voxel, -voxel, voxel, voxel])
     assignment = assign_views_to_tiles(grid, bounds)
     tiles = []
     for t in range(grid.num_tiles):
@@ -260,11 +309,11 @@ def make_tile_plan(ctx: RunContext, store: RunStore) -> TilePlan:
         if len(members):
             tiles.append(TileEntry(t, grid.tile_id(t), tuple(int(views[i]) for i in members),
                                    int(counts[members].sum())))
-    return TilePlan(grid, tuple(tiles), tuple(views), int(counts.sum()))
+    return TilePlan(grid, tuple(tiles), tuple(views), int(counts.sum()), raster)
 
 
 def tile_task(ctx: RunContext, *after) -> TaskReport:
-    """Write ``OUT/tiles.json`` and drop tile files of an earlier plan."""
+    """Write ``OUT/tiles.json`` and drop the tile files and raster products of an earlier plan."""
     started, clock = time.time(), time.perf_counter()
     store = RunStore(ctx.out)
     if store.is_done("tile", "run"):
@@ -277,9 +326,18 @@ def tile_task(ctx: RunContext, *after) -> TaskReport:
     for stale in folder.iterdir():
         if stale.name not in keep:
             stale.unlink()
+    remove_raster_products(ctx.out)   # made on an earlier plan's raster
     store.mark_done("tile", "run", {"num_tiles": len(plan.tiles), "num_views": len(plan.views),
                                     "num_points": plan.num_points})
     return _report("tile", "tile", started, clock, computed=("run",), num_points=plan.num_points)
+
+
+def remove_raster_products(out: str) -> None:
+    """Delete ``OUT/rasters`` and the DSM, orthophoto and their previews."""
+    shutil.rmtree(Path(out) / RASTER_DIR, ignore_errors=True)
+    for stage in ("dsm", "ortho"):
+        for path in raster_products(out, stage):
+            path.unlink(missing_ok=True)
 
 
 # --- fuse -------------------------------------------------------------------------------------
@@ -317,14 +375,16 @@ def _tile_cloud(ctx: RunContext, store: RunStore, scene: Scene, grid: TileGrid, 
 
 
 def _ply_cloud(ctx: RunContext, cloud: TileCloud):
-    """The ``PlyCloud`` written for ``cloud``: its columns, the confidences when
-    ``fuse.confidences``, and always the reference view of each point (``view``)."""
+    """The ``PlyCloud`` written for ``cloud``: its points in file coordinates (the scene's world
+    offset added back), its columns, the confidences when ``fuse.confidences``, and always the
+    reference view of each point (``view``)."""
     from pipeline.io.ply import PlyCloud
 
     attributes = ({"c_geo": cloud.c_geo, "num_consistent": cloud.num_consistent}
                   if ctx.config.fuse.confidences else {})
     attributes["view"] = cloud.view
-    return PlyCloud(points=cloud.points, colors=cloud.colors, normals=cloud.normals,
+    offset = ProductFrame.from_dict(ctx.product_frame).world_offset
+    return PlyCloud(points=cloud.points + offset, colors=cloud.colors, normals=cloud.normals,
                     attributes=attributes)
 
 
@@ -358,7 +418,10 @@ def fuse_task(ctx: RunContext, tile: int, tile_id: str, views: tuple[int, ...], 
 # --- merge ------------------------------------------------------------------------------------
 def merge_task(ctx: RunContext, tile_ids: tuple[str, ...], *after) -> TaskReport:
     """Merge the tile PLYs into ``OUT/<merge.file_name>`` (atomically) in the order of their
-    merge keys (view, then pixel): the same bytes however the scene was cut into tiles."""
+    merge keys (view, then pixel): the same bytes however the scene was cut into tiles. Then
+    the LAS/LAZ clouds of ``merge.formats``, streamed from it in the products' frame; the PLY
+    is removed when ``merge.formats`` does not ask for it."""
+    from pipeline.io.las import ply_to_las
     from pipeline.io.ply import write_ply
     from pipeline.io.ply_merge import merge_ply_files
 
@@ -366,18 +429,28 @@ def merge_task(ctx: RunContext, tile_ids: tuple[str, ...], *after) -> TaskReport
     store = RunStore(ctx.out)
     if store.is_done("merge", "run"):
         return _report("merge", "merge", started, clock, skipped=("run",))
-    out = Path(ctx.out) / ctx.config.merge.file_name
+    merge = ctx.config.merge
+    paths = merge.paths(ctx.out)
     try:
         if tile_ids:
             keys = [np.load(tile_keys_path(ctx.out, t), mmap_mode="r") for t in tile_ids]
-            total = merge_ply_files([tile_path(ctx.out, t) for t in tile_ids], out,
+            total = merge_ply_files([tile_path(ctx.out, t) for t in tile_ids], paths["ply"],
                                     comment="d2hc merged cloud", keys=keys)
         else:  # no view kept a point
             fuse = ctx.config.fuse
-            write_ply(out, _ply_cloud(ctx, TileCloud.empty(fuse.colors, fuse.normals)))
+            write_ply(paths["ply"], _ply_cloud(ctx, TileCloud.empty(fuse.colors, fuse.normals)))
             total = 0
+        products = ProductFrame.from_dict(ctx.product_frame)
+        for fmt, path in paths.items():
+            if fmt != "ply":
+                ply_to_las(paths["ply"], path, to_product=products.from_file,
+                           crs_wkt=products.crs_wkt)
+        if "ply" not in merge.formats:
+            paths["ply"].unlink()
+        for fmt in {"laz", "las"} - set(merge.formats):     # of an earlier config
+            paths["ply"].with_suffix(f".{fmt}").unlink(missing_ok=True)
         store.mark_done("merge", "run", {"num_points": total, "num_tiles": len(tile_ids),
-                                         "path": str(out)})
+                                         "files": {f: str(paths[f]) for f in merge.formats}})
     except Exception as exc:
         if is_disk_error(exc):
             raise

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from pipeline.runner.driver import driver_alive, read_run_state
-from pipeline.runner.tileplan import read_tile_plan
+from pipeline.runner.tileplan import read_tile_plan, stage_totals
 from pipeline.store import STAGES, FailureRecord, RunStore
 
 
@@ -72,8 +72,7 @@ def run_status(out: str | os.PathLike) -> RunStatus:
     now = time.time()
     end = now if running else state.get("finished_unix") or now
     plan = read_tile_plan(out) if store.is_done("tile", "run") else None
-    totals = {"infer": store.shape[0], "filter": store.shape[0], "tile": 1,
-              "fuse": None if plan is None else len(plan.tiles), "merge": 1}
+    totals = stage_totals(store.shape[0], plan, store.config)
     stages = []
     for spec, (stage, done, failed, _) in zip(STAGES, store.summary()):
         times = _recent_marker_times(out / "done" / stage, started or 0.0)
@@ -91,8 +90,8 @@ def run_status(out: str | os.PathLike) -> RunStatus:
         known = {s.stage: s.eta_s for s in stages if s.eta_s is not None}
         unknown = tuple(s.stage for s in stages if s.eta_s is None)
         view = [known[s] for s in ("infer", "filter") if s in known]
-        eta = (max(view) if view else 0.0) + sum(known.get(s, 0.0) for s in ("tile", "fuse",
-                                                                            "merge"))
+        eta = (max(view) if view else 0.0) + sum(known.get(s.stage, 0.0) for s in stages
+                                                 if s.stage not in ("infer", "filter"))
     return RunStatus(out=out, state=label, started_unix=started,
                      elapsed_s=None if started is None else end - started, stages=tuple(stages),
                      failures=tuple(store.failures()), eta_s=eta, eta_unknown=unknown,

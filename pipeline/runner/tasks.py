@@ -17,7 +17,9 @@ class RunContext:
     Fields: ``out`` run folder; ``scene_path`` and ``work_dir`` as given to ``read_scene``;
     ``scene_fingerprint`` and ``checkpoint_fingerprint`` (workers check they read the same
     scene, and key their model cache on the weights); ``ground_frame`` the
-    ``tiling.GroundFrame`` as a dict; ``config`` the resolved run config.
+    ``tiling.GroundFrame`` as a dict; ``product_frame`` the ``tiling.ProductFrame`` of the
+    products (CRS or local, and the scene's world offset) as a dict; ``config`` the resolved
+    run config.
     """
 
     out: str
@@ -26,6 +28,7 @@ class RunContext:
     scene_fingerprint: str
     checkpoint_fingerprint: str
     ground_frame: dict
+    product_frame: dict
     config: RunConfig
 
 

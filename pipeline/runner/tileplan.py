@@ -2,6 +2,7 @@
 
 Written once by the tile stage (atomically), read by the driver to plan the fuse tasks and by
 ``d2hc status``. Tiles whose halo no view's points reach are left out: they would be empty.
+Also where the tile-keyed stages put their files (tile PLYs, raster blocks and products).
 """
 
 from __future__ import annotations
@@ -12,12 +13,30 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from tiling import TileGrid
+from tiling.raster import RasterGrid
 
 from pipeline.io.atomic import write_text_atomic
 
 TILE_PLAN_FILE = "tiles.json"
 TILE_DIR = "tiles"
 FORMAT = 1
+# The raster products (pipeline.runner.raster_stages) and their per-tile blocks.
+RASTER_DIR = "rasters"
+DSM_FILE, DSM_PREVIEW, DSM_FILLED = "dsm.tif", "dsm_hillshade.png", "dsm_filled.npy"
+ORTHO_FILE, ORTHO_PREVIEW, COVERAGE = "ortho.tif", "ortho.png", "coverage.npy"
+ORTHO_GAINS = "ortho_gains.npy"
+
+
+def raster_products(out: str | Path, stage: str) -> list[Path]:
+    """The files the mosaic of ``stage`` ("dsm" or "ortho") writes in run folder ``out``."""
+    out = Path(out)
+    if stage == "dsm":
+        return [out / DSM_FILE, out / DSM_PREVIEW, out / RASTER_DIR / DSM_FILLED]
+    return [out / ORTHO_FILE, out / ORTHO_PREVIEW, out / RASTER_DIR / COVERAGE]
+
+
+def block_path(out: str, stage: str, tile_id: str) -> Path:
+    return Path(out) / RASTER_DIR / stage / f"{tile_id}.npz"
 
 
 @dataclass(frozen=True)
@@ -33,18 +52,22 @@ class TileEntry:
 
 @dataclass(frozen=True, eq=False)
 class TilePlan:
-    """Grid (None when no view kept a point), tiles to fuse, and the views the plan was made of."""
+    """Grid (None when no view kept a point), tiles to fuse, the views the plan was made of,
+    and the raster of the DSM and orthophoto (None when they are off): a grid in product
+    coordinates whose cell edges the tile edges lie on."""
 
     grid: TileGrid | None
     tiles: tuple[TileEntry, ...]
     views: tuple[int, ...]
     num_points: int
+    raster: RasterGrid | None = None
 
     def to_dict(self) -> dict:
         return {"format": FORMAT, "grid": None if self.grid is None else self.grid.to_dict(),
                 "views": list(self.views), "num_points": self.num_points,
                 "tiles": [{"index": t.index, "id": t.id, "views": list(t.views),
-                           "view_points": t.view_points} for t in self.tiles]}
+                           "view_points": t.view_points} for t in self.tiles],
+                "raster": None if self.raster is None else self.raster.to_dict()}
 
     @classmethod
     def from_dict(cls, data: dict) -> "TilePlan":
@@ -53,7 +76,9 @@ class TilePlan:
         grid = None if data["grid"] is None else TileGrid.from_dict(data["grid"])
         tiles = tuple(TileEntry(int(t["index"]), str(t["id"]), tuple(int(v) for v in t["views"]),
                                 int(t["view_points"])) for t in data["tiles"])
-        return cls(grid, tiles, tuple(int(v) for v in data["views"]), int(data["num_points"]))
+        raster = None if data.get("raster") is None else RasterGrid.from_dict(data["raster"])
+        return cls(grid, tiles, tuple(int(v) for v in data["views"]), int(data["num_points"]),
+                   raster)
 
 
 def tile_plan_path(out: str | os.PathLike) -> Path:
@@ -84,3 +109,23 @@ def read_tile_plan(out: str | os.PathLike) -> TilePlan | None:
         return TilePlan.from_dict(json.loads(path.read_text()))
     except (ValueError, KeyError, TypeError) as exc:
         raise ValueError(f"{path}: unreadable tile plan ({exc}); rerun with --restart-from tile") from exc
+
+
+MOSAIC_KEY = "mosaic"
+"""Key of the dsm and ortho stages' whole-scene raster (their other keys are tile ids)."""
+GAINS_KEY = "gains"
+"""Key of the ortho stage's exposure gains of the whole scene (before its tiles)."""
+
+
+def stage_totals(num_views: int, plan: TilePlan | None, config: dict) -> dict[str, int | None]:
+    """Keys each stage has when complete (None: not known before the tile stage).
+
+    ``config`` is the run's resolved config as a dict (``RunStore.config``). When on, the dsm
+    stage has a key per tile plus the mosaic, the ortho stage also the gains; else none.
+    """
+    rasters = None if plan is None else (len(plan.tiles) if plan.raster is not None else 0)
+    ortho_on = config.get("ortho", {}).get("enabled", True)
+    return {"infer": num_views, "filter": num_views, "tile": 1,
+            "fuse": None if plan is None else len(plan.tiles), "merge": 1,
+            "dsm": rasters and rasters + 1, "ortho": rasters and (rasters + 2 if ortho_on else 0),
+            "report": 1}

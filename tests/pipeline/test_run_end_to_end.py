@@ -29,8 +29,10 @@ def test_merged_cloud_matches_ground_truth(reference_run, run_scene):
     assert metrics["f_score"] >= 0.7
     # every stage done, each key once; the config written next to the outputs loads back
     by_stage = {s.stage: s for s in summary.stages}
+    tiles = summary.num_tiles
     assert [(s.done, s.total, s.failed) for s in summary.stages] == \
-        [(8, 8, 0), (8, 8, 0), (1, 1, 0), (summary.num_tiles,) * 2 + (0,), (1, 1, 0)]
+        [(8, 8, 0), (8, 8, 0), (1, 1, 0), (tiles, tiles, 0), (1, 1, 0), (tiles + 1, tiles + 1, 0),
+         (tiles + 2, tiles + 2, 0), (1, 1, 0)]
     assert by_stage["infer"].computed == 8 and by_stage["filter"].computed == 8
     assert yaml.safe_load((out / "config.yaml").read_text()) == to_dict(run_config())
     assert RunStore.open(out).config == to_dict(run_config())

@@ -19,7 +19,7 @@ def test_plan_filter_waits_for_its_views_and_neighbours_infer_only():
     scene = Scene("/x", "mvsnet", tuple(views))
     config = load_run_config(None, ["cluster.infer_views_per_task=2",
                                     "cluster.filter_views_per_task=2", "cluster.use_gpu=true"])
-    ctx = RunContext("/out", "/x", "/out/work", "s", "c", {}, config)
+    ctx = RunContext("/out", "/x", "/out/work", "s", "c", {}, {}, config)
     # views 0 and 1 were inferred by an earlier run: no task, no dependency
     tasks = plan_view_stages(ctx, scene, [2, 3, 4, 5], range(6), "tok")
     by_key = {t.key: t for t in tasks}

@@ -107,7 +107,9 @@ def test_restart_from_filter_redoes_filter_and_later_only(run_scene, finished_co
     assert summary.complete
     assert _markers(finished_copy, "infer") == infer_before
     computed = {s.stage: s.computed for s in summary.stages}
-    assert computed == {"infer": 0, "filter": 8, "tile": 1, "fuse": summary.num_tiles, "merge": 1}
+    assert computed == {"infer": 0, "filter": 8, "tile": 1, "fuse": summary.num_tiles, "merge": 1,
+                        "dsm": summary.num_tiles + 1, "ortho": summary.num_tiles + 2,
+                        "report": 1}
     assert all(_markers(finished_copy, "filter")[n] != filter_before[n] for n in filter_before)
     # a stricter tau keeps fewer pixels; the merged cloud follows the new filter
     kept = int(store_arrays(finished_copy)["mask"].sum())

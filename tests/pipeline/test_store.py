@@ -153,13 +153,18 @@ def test_failure_then_success_clears_the_record(tmp_path):
     assert store.failures() == [] and store.is_done("infer", 2)
 
 
+PRODUCTS = ["dsm", "ortho", "report"]
+
+
 @pytest.mark.parametrize("changed, invalid", [
     ({}, []),
-    ({"scene": "other"}, ["infer", "filter", "tile", "fuse", "merge"]),
-    ({"checkpoint": "other"}, ["infer", "filter", "tile", "fuse", "merge"]),
-    ({"config/filter": "other"}, ["filter", "tile", "fuse", "merge"]),
-    ({"config/fuse": "x", "config/merge": "y"}, ["fuse", "merge"]),
-    ({"config/merge": "other"}, ["merge"]),
+    ({"scene": "other"}, ["infer", "filter", "tile", "fuse", "merge", *PRODUCTS]),
+    ({"checkpoint": "other"}, ["infer", "filter", "tile", "fuse", "merge", *PRODUCTS]),
+    ({"config/filter": "other"}, ["filter", "tile", "fuse", "merge", *PRODUCTS]),
+    ({"config/fuse": "x", "config/merge": "y"}, ["fuse", "merge", *PRODUCTS]),
+    ({"config/merge": "other"}, ["merge", *PRODUCTS]),
+    ({"config/dsm": "other"}, PRODUCTS),
+    ({"config/ortho": "other"}, ["ortho", "report"]),
 ])
 def test_fingerprint_changes_invalidate_exactly_the_later_stages(tmp_path, changed, invalid):
     store = _store(tmp_path)
@@ -191,7 +196,8 @@ def test_changed_inputs_refuse_unless_restarted_from_the_right_stage(tmp_path):
     assert [store.done_keys(s) for s in ("filter", "tile", "fuse", "merge")] == [[]] * 4
     assert store.failures() == []
     assert store.summary() == [("infer", V, 0, V), ("filter", 0, 0, V), ("tile", 0, 0, 1),
-                               ("fuse", 0, 0, None), ("merge", 0, 0, 1)]
+                               ("fuse", 0, 0, None), ("merge", 0, 0, 1), ("dsm", 0, 0, None),
+                               ("ortho", 0, 0, None), ("report", 0, 0, 1)]
     # the new fingerprints are recorded: the same inputs now open, the old ones are refused
     assert _store(tmp_path, fps=new).check_compatible(new) == []
     with pytest.raises(IncompatibleStoreError):
@@ -210,6 +216,20 @@ def test_restart_from_a_stage_clears_only_it_and_later_ones(tmp_path):
     assert all(store.done_keys(s) == [] for s in ("infer", "filter", "tile"))
     with pytest.raises(ValueError, match="unknown stage 'fusion'"):
         store.restart_from("fusion")
+
+
+def test_a_store_of_an_older_d2hc_adopts_the_new_stages(tmp_path):
+    store = _store(tmp_path)
+    _mark_everything(store)
+    group = store._open_group()
+    stages = store.recorded_fingerprints()
+    for name in PRODUCTS:            # as a store written before the raster stages existed
+        del stages[name]
+    group.attrs.update({"stages": stages})
+    reopened = _store(tmp_path)      # no IncompatibleStoreError, nothing cleared
+    assert reopened.check_compatible(FPS) == []
+    assert reopened.done_keys("merge") == ["ply"] and reopened.done_keys("fuse") == ["t_000_000"]
+    assert set(PRODUCTS) <= set(reopened.recorded_fingerprints())
 
 
 def test_reopening_with_another_shape_is_a_clear_error(tmp_path):
