@@ -9,7 +9,10 @@ filter, tiles, fusion, merge) at the issue's test setting: D=128 in inverse dept
 views, images 384x288 or larger, scene seeds never used in training (training uses 1000+,
 validation 9000+). Printed side by side, per scene and pooled:
 - before filtering, the share of valid pixels within 1% relative depth error (and 0.5%, 2%);
-- after dynamic filtering and fusion, the F-score at tau = 1 ground sample distance.
+- after dynamic filtering and fusion, the F-score at tau = 1 ground sample distance;
+- the DSM against the ground-truth cloud rasterised on its grid (RMSE, median error, share of
+  cells within 1 GSD, completeness) and the orthophoto against the generator's true one (mean
+  absolute colour error, SSIM, coverage).
 The ``groundtruth`` row feeds the scene's ground-truth depth (probability 1) through the same
 filter and fusion: the F-score that perfect depth maps reach on these views, the ceiling for
 both estimators (the rest of the ground-truth cloud is seen by too few views to pass the check).
@@ -30,6 +33,7 @@ from configs.loader import to_dict
 from pipeline.config import load_run_config
 from pipeline.image_io import read_depth_gt
 from pipeline.io.ply import read_ply
+from pipeline.product_eval import evaluate_dsm, evaluate_ortho
 from pipeline.readers import read_scene
 from pipeline.runner import run_pipeline
 from pipeline.runner.driver import checkpoint_fingerprint, fingerprints, scene_size
@@ -66,10 +70,19 @@ def evaluate(scene_dir: Path, run_dir: Path, overrides: list[str], ground_truth:
     cloud = cloud_metrics(read_ply(summary.merged).points, read_ply(scene_dir / "gt_points.ply").points,
                           [gsd])
     at_gsd = cloud["per_tau"][0]
-    return {"within_0.5pct": depth["within_0.5pct"], "within_1pct": depth["within_1pct"],
-            "within_2pct": depth["within_2pct"], "f_1gsd": at_gsd["f_score"],
-            "precision_1gsd": at_gsd["precision"], "recall_1gsd": at_gsd["recall"],
-            "points": summary.num_points, "seconds": summary.elapsed_s}
+    out = {"within_0.25pct": depth["within_0.25pct"],
+           "within_0.5pct": depth["within_0.5pct"], "within_1pct": depth["within_1pct"],
+           "within_2pct": depth["within_2pct"], "f_1gsd": at_gsd["f_score"],
+           "precision_1gsd": at_gsd["precision"], "recall_1gsd": at_gsd["recall"],
+           "points": summary.num_points, "seconds": summary.elapsed_s}
+    if (run_dir / "dsm.tif").is_file():
+        dsm = evaluate_dsm(run_dir / "dsm.tif", scene_dir / "gt_points.ply")
+        out.update({f"dsm_{k}": dsm[k] for k in ("cell_m", "rmse_m", "median_abs_m",
+                                                 "within_tolerance", "completeness")})
+    if (run_dir / "ortho.tif").is_file():
+        ortho = evaluate_ortho(run_dir / "ortho.tif", scene_dir, run_dir / "dsm.tif")
+        out.update({f"ortho_{k}": ortho[k] for k in ("mae", "ssim", "coverage")})
+    return out
 
 
 def main() -> None:
@@ -102,13 +115,26 @@ def main() -> None:
             shutil.rmtree(run_dir, ignore_errors=True)
             rows.append((seed, name, evaluate(scene_dir, run_dir, overrides, name == "groundtruth")))
             print(seed, name, json.dumps(rows[-1][2]), flush=True)
-    print(f"\n{'seed':>6} {'estimator':>12} {'<0.5%':>7} {'<1%':>7} {'<2%':>7} {'F@1GSD':>7} {'P':>6} {'R':>6}")
+    print(f"\n{'seed':>6} {'estimator':>12} {'<0.25%':>7} {'<0.5%':>7} {'<1%':>7} {'<2%':>7} "
+          f"{'F@1GSD':>7} {'P':>6} {'R':>6} {'s':>6}")
     for seed, name, m in rows:
-        print(f"{seed:>6} {name:>12} {m['within_0.5pct']:>7.3f} {m['within_1pct']:>7.3f} "
-              f"{m['within_2pct']:>7.3f} {m['f_1gsd']:>7.3f} {m['precision_1gsd']:>6.3f} {m['recall_1gsd']:>6.3f}")
+        print(f"{seed:>6} {name:>12} {m['within_0.25pct']:>7.3f} {m['within_0.5pct']:>7.3f} "
+              f"{m['within_1pct']:>7.3f} "
+              f"{m['within_2pct']:>7.3f} {m['f_1gsd']:>7.3f} {m['precision_1gsd']:>6.3f} "
+              f"{m['recall_1gsd']:>6.3f} {m['seconds']:>6.1f}")
+    if any("dsm_rmse_m" in m for _, _, m in rows):
+        print(f"\n{'seed':>6} {'estimator':>12} {'cell m':>7} {'DSM RMSE':>9} {'median':>7} "
+              f"{'<1 GSD':>7} {'compl.':>7} {'ortho MAE':>10} {'SSIM':>6} {'cover':>6}")
+        for seed, name, m in rows:
+            print(f"{seed:>6} {name:>12} {m['dsm_cell_m']:>7.2f} {m['dsm_rmse_m']:>9.3f} "
+                  f"{m['dsm_median_abs_m']:>7.3f} {m['dsm_within_tolerance']:>7.3f} "
+                  f"{m['dsm_completeness']:>7.3f} {m.get('ortho_mae', float('nan')):>10.2f} "
+                  f"{m.get('ortho_ssim', float('nan')):>6.3f} "
+                  f"{m.get('ortho_coverage', float('nan')):>6.3f}")
     for name in estimators:
         sel = [m for _, n, m in rows if n == name]
-        print(f"{'mean':>6} {name:>12} {np.mean([m['within_0.5pct'] for m in sel]):>7.3f} "
+        print(f"{'mean':>6} {name:>12} {np.mean([m['within_0.25pct'] for m in sel]):>7.3f} "
+              f"{np.mean([m['within_0.5pct'] for m in sel]):>7.3f} "
               f"{np.mean([m['within_1pct'] for m in sel]):>7.3f} {np.mean([m['within_2pct'] for m in sel]):>7.3f} "
               f"{np.mean([m['f_1gsd'] for m in sel]):>7.3f}")
     net = [m for _, n, m in rows if n == "network"]

@@ -24,7 +24,7 @@ import open3d as o3d
 import open3d.core as o3c
 import torch
 
-DEPTH_THRESHOLDS = (0.005, 0.01, 0.02)
+DEPTH_THRESHOLDS = (0.0025, 0.005, 0.01, 0.02)
 
 
 def _numpy(array) -> np.ndarray:
@@ -34,8 +34,8 @@ def _numpy(array) -> np.ndarray:
 def depth_metrics(pred, gt, mask=None) -> dict:
     """Metrics of a (H, W) predicted depth against (H, W) ground truth; numpy or torch inputs.
 
-    Returns ``{"abs_rel", "within_0.5pct", "within_1pct", "within_2pct", "kept_fraction",
-    "num_evaluated", "num_gt"}`` (NaN ratios when nothing is evaluated).
+    Returns ``{"abs_rel", "within_0.25pct", "within_0.5pct", "within_1pct", "within_2pct",
+    "kept_fraction", "num_evaluated", "num_gt"}`` (NaN ratios when nothing is evaluated).
     """
     pred, gt = _numpy(pred).astype(np.float64), _numpy(gt).astype(np.float64)
     if pred.shape != gt.shape:
