@@ -62,8 +62,9 @@ def evaluate_dsm(dsm_path: str | os.PathLike, gt_path: str | os.PathLike,
 def evaluate_ortho(ortho_path: str | os.PathLike, synth_dir: str | os.PathLike,
                    dsm_path: str | os.PathLike | None = None) -> dict:
     """Mean absolute colour error and SSIM of the orthophoto at ``ortho_path`` against the true
-    orthophoto of the generated scene ``synth_dir``, rendered at the same cell centres, over the
-    cells both cover."""
+    orthophoto of the generated scene ``synth_dir``, rendered at the same cell centres (at the
+    DSM's heights when ``dsm_path`` is given), over the cells both cover; ``coverage`` is the
+    share of the DSM's cells (without a DSM: of the cells in the scene) that are coloured."""
     from fusion.image_metrics import mean_abs_error, ssim
     from pipeline.synth.truth_rasters import truth_rasters_for_scene
 
@@ -71,16 +72,20 @@ def evaluate_ortho(ortho_path: str | os.PathLike, synth_dir: str | os.PathLike,
     data, grid, _, tags = read_raster(ortho_path)
     frame = _product_frame(ortho_path, tags)
     rgba = np.moveaxis(np.asarray(data), 0, -1)
-    height = np.zeros((grid.height, grid.width))
+    height, surface = np.zeros((grid.height, grid.width)), None
     if dsm_path is not None:
         dsm = read_raster(dsm_path)[0]
-        height = np.where(np.isfinite(dsm), dsm, 0.0)
+        surface = np.isfinite(dsm)
+        height = np.where(surface, dsm, 0.0)
     centres = grid.centres()
     product = np.concatenate([centres, height[..., None]], axis=-1)
     world_xy = frame.to_world(product)[..., :2] + frame.world_offset[:2]
     truth_rgb, _, valid = truth_rasters_for_scene(synth_dir, world_xy)
-    mask = valid & (rgba[..., 3] > 0)
+    coloured = rgba[..., 3] > 0
+    mask = valid & coloured
+    # coverage: of the cells with a height (of every cell without the DSM), the share coloured
+    base = valid if surface is None else surface
     return {"ortho": str(ortho_path), "scene": str(synth_dir), "cells": int(mask.sum()),
-            "coverage": float(mask.sum() / max(valid.sum(), 1)),
+            "coverage": float((coloured & base).sum() / max(base.sum(), 1)),
             "mae": mean_abs_error(rgba[..., :3], truth_rgb, mask),
             "ssim": ssim(rgba[..., :3], truth_rgb, mask)}
