@@ -15,9 +15,13 @@ from pathlib import Path
 
 import numpy as np
 
-TASKS_FILE = "tasks.jsonl"
+from pipeline.runner.tasks import TASK_LOG_FILE
+from pipeline.runner.tileplan import (COVERAGE, DSM_FILE, DSM_PREVIEW, ORTHO_FILE, ORTHO_PREVIEW,
+                                      RASTER_DIR)
+
+TASKS_FILE = TASK_LOG_FILE
 EVAL_FILE = "eval.json"
-COVERAGE_FILE = "rasters/coverage.npy"
+COVERAGE_FILE = f"{RASTER_DIR}/{COVERAGE}"
 MAX_FILTER_VIEWS = 1000
 """At most this many views (evenly spaced) are read for the filter's kept share."""
 _COVERAGE_BLOCK_CELLS = 1 << 22
@@ -295,11 +299,11 @@ def products(out: Path, config: dict, merge_record: dict | None) -> list[Product
     entries += [(cloud.with_suffix(f".{f}").name, f"point cloud ({f.upper()})", points)
                 for f in formats if f != "ply"]
     if (config.get("dsm") or {}).get("enabled", True):
-        entries += [("dsm.tif", "digital surface model (GeoTIFF)", None),
-                    ("dsm_hillshade.png", "DSM hillshade preview (PNG)", None)]
+        entries += [(DSM_FILE, "digital surface model (GeoTIFF)", None),
+                    (DSM_PREVIEW, "DSM hillshade preview (PNG)", None)]
         if (config.get("ortho") or {}).get("enabled", True):
-            entries += [("ortho.tif", "orthophoto (GeoTIFF)", None),
-                        ("ortho.png", "orthophoto preview (PNG)", None),
+            entries += [(ORTHO_FILE, "orthophoto (GeoTIFF)", None),
+                        (ORTHO_PREVIEW, "orthophoto preview (PNG)", None),
                         (COVERAGE_FILE, "views per orthophoto cell (NumPy)", None)]
     out_list = []
     for name, what, count in entries:

@@ -24,6 +24,7 @@ from pipeline.report.inputs import (COVERAGE_FILE, EVAL_FILE, MAX_FILTER_VIEWS, 
                                     TaskRecord, coverage_stats, evenly_spaced,
                                     filter_kept_shares, products, read_json, stage_task_totals,
                                     view_label, worker_use)
+from pipeline.runner.tileplan import DSM_PREVIEW, ORTHO_PREVIEW
 
 MAX_PREVIEW_VIEWS = 4
 MAX_FAILURES = 20
@@ -167,11 +168,11 @@ def _preview(run: RunFolder, images: Images, name: str, what: str, stage: str) -
 
 
 def ortho_section(run: RunFolder, images: Images) -> Markup:
-    return _preview(run, images, "ortho.png", "orthophoto preview", "ortho")
+    return _preview(run, images, ORTHO_PREVIEW, "orthophoto preview", "ortho")
 
 
 def dsm_section(run: RunFolder, images: Images) -> Markup:
-    return _preview(run, images, "dsm_hillshade.png", "DSM hillshade", "dsm")
+    return _preview(run, images, DSM_PREVIEW, "DSM hillshade", "dsm")
 
 
 def coverage_section(run: RunFolder, images: Images) -> Markup:

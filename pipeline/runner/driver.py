@@ -43,7 +43,7 @@ from pipeline.io.atomic import write_text_atomic
 from pipeline.runner import cluster as clusters
 from pipeline.runner import plan as planning
 from pipeline.runner.execute import DependencyFailed, Outcome, Progress, run_in_process, run_on_dask
-from pipeline.runner.tasks import RunContext, TaskReport
+from pipeline.runner.tasks import TASK_LOG_FILE, RunContext, TaskReport
 from pipeline.runner.tileplan import (GAINS_KEY, MOSAIC_KEY, ORTHO_GAINS, RASTER_DIR,
                                      raster_products, read_tile_plan, stage_totals,
                                      tile_keys_path, tile_path)
@@ -54,7 +54,6 @@ from tiling import ProductFrame, crs_ground_frame, ground_frame_from_cameras
 log = logging.getLogger("d2hc.run")
 
 RUN_STATE_FILE = "run.json"
-TASK_LOG_FILE = "tasks.jsonl"
 CONFIG_FILE = "config.yaml"
 WORK_DIR = "work"
 # Exit statuses of ``d2hc run`` (also in the command's help).
