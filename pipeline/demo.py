@@ -120,7 +120,7 @@ def main(argv: list[str] | None = None) -> int:
         ortho = quality["ortho"] = evaluate_ortho(run_dir / "ortho.tif", scene,
                                                   run_dir / "dsm.tif")
         print(f"  orthophoto against the true one: mean |colour error| {ortho['mae']:.1f} / 255, "
-              f"SSIM {ortho['ssim']:.3f} over {ortho['coverage']:.1%} of the cells")
+              f"SSIM {ortho['ssim']:.3f}; it colours {ortho['coverage']:.1%} of the DSM's cells")
     write_text_atomic(run_dir / "eval.json", json.dumps(quality, indent=1))
     print(f"  report: {write_report(run_dir)}")
     return summary.exit_status
