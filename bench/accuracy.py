@@ -29,27 +29,15 @@ from pathlib import Path
 import numpy as np
 
 from fusion.metrics import cloud_metrics, depth_metrics
-from configs.loader import to_dict
 from pipeline.config import load_run_config
 from pipeline.image_io import read_depth_gt
 from pipeline.io.ply import read_ply
 from pipeline.product_eval import evaluate_dsm, evaluate_ortho
 from pipeline.readers import read_scene
 from pipeline.runner import run_pipeline
-from pipeline.runner.driver import checkpoint_fingerprint, fingerprints, scene_size
+from pipeline.runner.true_depth import seed_true_depth
 from pipeline.store import RunStore
 from pipeline.synth import synthesize_scene
-
-
-def seed_ground_truth_depth(scene, run_dir: Path, config) -> None:
-    """Create the run's store with the infer stage done: ground-truth depth, probability 1."""
-    height, width = scene_size(scene)
-    store = RunStore.create_or_open(run_dir, len(scene), height, width,
-                                    fingerprints(scene, config, checkpoint_fingerprint(config)),
-                                    to_dict(config))
-    for i, view in enumerate(scene.views):
-        depth = read_depth_gt(view)
-        store.write_view("infer", i, depth=depth, prob=(depth > 0).astype(np.float32))
 
 
 def evaluate(scene_dir: Path, run_dir: Path, overrides: list[str], ground_truth: bool = False) -> dict:
@@ -58,7 +46,7 @@ def evaluate(scene_dir: Path, run_dir: Path, overrides: list[str], ground_truth:
                                     *overrides])
     scene = read_scene(scene_dir)
     if ground_truth:
-        seed_ground_truth_depth(scene, run_dir, config)
+        seed_true_depth(scene, run_dir, config)
     summary = run_pipeline(scene_dir, run_dir, config)
     store = RunStore.open(run_dir)
     preds, gts = [], []

@@ -31,21 +31,3 @@ def store_arrays(out) -> dict[str, np.ndarray]:
     return {a.name: np.stack([store.read(a.name, v) for v in range(store.shape[0])])
             for a in ARRAYS}
 
-
-def seed_true_depth(scene_dir, out, config) -> None:
-    """Create the run store of ``out`` with the infer stage done from the scene's ground-truth
-    depth (probability 1 where there is a surface): the later stages then see perfect depth."""
-    from configs.loader import to_dict
-    from pipeline.image_io import read_depth_gt
-    from pipeline.readers import read_scene
-    from pipeline.runner.driver import checkpoint_fingerprint, fingerprints, scene_size
-    from pipeline.store import RunStore
-
-    scene = read_scene(scene_dir)
-    height, width = scene_size(scene)
-    store = RunStore.create_or_open(out, len(scene), height, width,
-                                    fingerprints(scene, config, checkpoint_fingerprint(config)),
-                                    to_dict(config))
-    for i, view in enumerate(scene.views):
-        depth = read_depth_gt(view)
-        store.write_view("infer", i, depth=depth, prob=(depth > 0).astype(np.float32))

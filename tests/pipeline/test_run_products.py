@@ -15,10 +15,12 @@ from pipeline.io.geotiff import is_valid_cog, read_raster
 from pipeline.io.las import read_las
 from pipeline.io.ply import read_ply
 from pipeline.product_eval import evaluate_dsm
+from pipeline.readers import read_scene
 from pipeline.runner import run_pipeline
 from pipeline.runner.tileplan import read_tile_plan
 from pipeline.store import RunStore
-from run_helpers import run_config, seed_true_depth
+from pipeline.runner.true_depth import seed_true_depth
+from run_helpers import run_config
 from tiling import ProductFrame
 
 SYNC = "cluster.scheduler_address=synchronous"
@@ -56,7 +58,7 @@ def test_the_dsm_of_true_depth_matches_the_survey_truth(run_scene, tmp_path, cap
     scene, meta = run_scene
     out = tmp_path / "true_depth"
     config = run_config(SYNC)
-    seed_true_depth(scene, out, config)
+    seed_true_depth(read_scene(scene), out, config)
     assert run_pipeline(scene, out, config).complete
     errors = evaluate_dsm(out / "dsm.tif", scene / "gt_points.ply")
     assert errors["gsd_m"] == meta["gsd_m"]
@@ -135,3 +137,11 @@ def test_laz_only_and_no_rasters(copied_run):
     assert (out / "merged.laz").is_file() and not (out / "merged.ply").exists()
     assert summary.merged == out / "merged.laz"
     assert read_tile_plan(out).raster is None
+
+
+def test_true_depth_needs_ground_truth_maps(run_scene, tmp_path):
+    scene = tmp_path / "no_truth"
+    shutil.copytree(run_scene[0], scene, ignore=shutil.ignore_patterns("rendered_depth_maps"))
+    with pytest.raises(ValueError, match="has no ground-truth depth map"):
+        seed_true_depth(read_scene(scene), tmp_path / "out", run_config(SYNC))
+    assert not (tmp_path / "out").exists()
