@@ -30,7 +30,7 @@ import numpy as np
 
 from pipeline.disk import is_disk_error
 from pipeline.io.atomic import write_bytes_atomic
-from pipeline.runner.stages import _report, median_gsd_m, worker_scene
+from pipeline.runner.stages import median_gsd_m, task_report, worker_scene
 from pipeline.runner.tasks import RunContext, TaskReport
 from pipeline.runner.tileplan import (COVERAGE, DSM_FILE, DSM_FILLED, DSM_PREVIEW, GAINS_KEY,
                                      MOSAIC_KEY, ORTHO_FILE, ORTHO_GAINS, ORTHO_PREVIEW,
@@ -82,12 +82,12 @@ def _tags(ctx: RunContext, what: str) -> dict:
 
 
 def _run_keyed(stage: str, key: str, ctx: RunContext, work) -> TaskReport:
-    """Skip ``key`` when done, else run ``work() -> (info dict, num_points)`` and mark it
-    done; per-key errors are recorded (disk errors stop the run)."""
+    """Skip ``key`` when done, else run ``work(store) -> info`` (a dict for the done marker)
+    and mark it done; per-key errors are recorded (disk errors stop the run)."""
     started, clock = time.time(), time.perf_counter()
     store = RunStore(ctx.out)
     if store.is_done(stage, key):
-        return _report(stage, f"{stage}-{key}", started, clock, skipped=(key,))
+        return task_report(stage, f"{stage}-{key}", started, clock, skipped=(key,))
     try:
         info = work(store)
         store.mark_done(stage, key, info)
@@ -96,8 +96,8 @@ def _run_keyed(stage: str, key: str, ctx: RunContext, work) -> TaskReport:
             raise
         log.warning("%s of %s failed: %s", stage, key, exc)
         store.mark_failed(stage, key, exc)
-        return _report(stage, f"{stage}-{key}", started, clock, failed=(key,))
-    return _report(stage, f"{stage}-{key}", started, clock, computed=(key,))
+        return task_report(stage, f"{stage}-{key}", started, clock, failed=(key,))
+    return task_report(stage, f"{stage}-{key}", started, clock, computed=(key,))
 
 
 # --- dsm --------------------------------------------------------------------------------------

@@ -73,7 +73,9 @@ def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux, else bytes
 
 
-def _report(stage: str, key: str, started: float, clock: float, **fields) -> TaskReport:
+def task_report(stage: str, key: str, started: float, clock: float, **fields) -> TaskReport:
+    """The ``TaskReport`` of a task that began at ``started`` (epoch s) / ``clock`` (perf
+    counter), with this worker's name, peak memory and model loads."""
     return TaskReport(stage=stage, key=key, seconds=time.perf_counter() - clock, started=started,
                       worker=_worker_name(), peak_rss_mb=_peak_rss_mb(),
                       model_loads=_MODEL_LOADS, **fields)
@@ -144,7 +146,7 @@ def infer_task(ctx: RunContext, views: tuple[int, ...], *after) -> TaskReport:
             store.mark_failed("infer", v, exc, label=scene.views[v].name)
             failed.append(v)
         view_clock = time.perf_counter()
-    return _report("infer", f"infer-{views[0]}", started, clock, computed=tuple(computed),
+    return task_report("infer", f"infer-{views[0]}", started, clock, computed=tuple(computed),
                    skipped=tuple(skipped), failed=tuple(failed))
 
 
@@ -229,7 +231,7 @@ def filter_task(ctx: RunContext, views: tuple[int, ...], *after) -> TaskReport:
             log.warning("filter of view %s failed: %s", scene.views[v].name, exc)
             store.mark_failed("filter", v, exc, label=scene.views[v].name)
             failed.append(v)
-    return _report("filter", f"filter-{views[0]}", started, clock, computed=tuple(computed),
+    return task_report("filter", f"filter-{views[0]}", started, clock, computed=tuple(computed),
                    skipped=tuple(skipped), failed=tuple(failed), num_points=points)
 
 
@@ -241,7 +243,7 @@ def verify_task(ctx: RunContext, stage: str, views: tuple[int, ...], *after) -> 
     store = RunStore(ctx.out)
     damaged = tuple(v for v in views if not store.is_done(stage, v, verify=True))
     ok = tuple(v for v in views if v not in damaged)
-    return _report(f"verify_{stage}", f"verify-{stage}-{views[0]}", started, clock,
+    return task_report(f"verify_{stage}", f"verify-{stage}-{views[0]}", started, clock,
                    computed=ok, failed=damaged)
 
 
@@ -317,7 +319,7 @@ def tile_task(ctx: RunContext, *after) -> TaskReport:
     started, clock = time.time(), time.perf_counter()
     store = RunStore(ctx.out)
     if store.is_done("tile", "run"):
-        return _report("tile", "tile", started, clock, skipped=("run",))
+        return task_report("tile", "tile", started, clock, skipped=("run",))
     plan = make_tile_plan(ctx, store)
     write_tile_plan(ctx.out, plan)
     keep = {f"{t.id}.ply" for t in plan.tiles}
@@ -329,7 +331,7 @@ def tile_task(ctx: RunContext, *after) -> TaskReport:
     remove_raster_products(ctx.out)   # made on an earlier plan's raster
     store.mark_done("tile", "run", {"num_tiles": len(plan.tiles), "num_views": len(plan.views),
                                     "num_points": plan.num_points})
-    return _report("tile", "tile", started, clock, computed=("run",), num_points=plan.num_points)
+    return task_report("tile", "tile", started, clock, computed=("run",), num_points=plan.num_points)
 
 
 def remove_raster_products(out: str) -> None:
@@ -396,7 +398,7 @@ def fuse_task(ctx: RunContext, tile: int, tile_id: str, views: tuple[int, ...], 
     started, clock = time.time(), time.perf_counter()
     store = RunStore(ctx.out)
     if store.is_done("fuse", tile_id):
-        return _report("fuse", tile_id, started, clock, skipped=(tile_id,))
+        return task_report("fuse", tile_id, started, clock, skipped=(tile_id,))
     try:
         cloud = _tile_cloud(ctx, store, worker_scene(ctx), TileGrid.from_dict(grid), tile, views)
         path = tile_path(ctx.out, tile_id)
@@ -411,8 +413,8 @@ def fuse_task(ctx: RunContext, tile: int, tile_id: str, views: tuple[int, ...], 
             raise
         log.warning("fuse of tile %s failed: %s", tile_id, exc)
         store.mark_failed("fuse", tile_id, exc)
-        return _report("fuse", tile_id, started, clock, failed=(tile_id,))
-    return _report("fuse", tile_id, started, clock, computed=(tile_id,), num_points=len(cloud))
+        return task_report("fuse", tile_id, started, clock, failed=(tile_id,))
+    return task_report("fuse", tile_id, started, clock, computed=(tile_id,), num_points=len(cloud))
 
 
 # --- merge ------------------------------------------------------------------------------------
@@ -428,7 +430,7 @@ def merge_task(ctx: RunContext, tile_ids: tuple[str, ...], *after) -> TaskReport
     started, clock = time.time(), time.perf_counter()
     store = RunStore(ctx.out)
     if store.is_done("merge", "run"):
-        return _report("merge", "merge", started, clock, skipped=("run",))
+        return task_report("merge", "merge", started, clock, skipped=("run",))
     merge = ctx.config.merge
     paths = merge.paths(ctx.out)
     try:
@@ -455,8 +457,8 @@ def merge_task(ctx: RunContext, tile_ids: tuple[str, ...], *after) -> TaskReport
         if is_disk_error(exc):
             raise
         store.mark_failed("merge", "run", exc)
-        return _report("merge", "merge", started, clock, failed=("run",))
-    return _report("merge", "merge", started, clock, computed=("run",), num_points=total)
+        return task_report("merge", "merge", started, clock, failed=("run",))
+    return task_report("merge", "merge", started, clock, computed=("run",), num_points=total)
 
 
 def reset_worker_caches() -> None:
