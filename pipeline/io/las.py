@@ -34,6 +34,7 @@ temporary sibling renamed over the target only when the whole file is written
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
 import os
 from collections.abc import Callable, Iterator, Mapping, Sequence
@@ -53,6 +54,8 @@ SOURCE_ID_OVERFLOW = 65535
 """``point_source_id`` of a point whose view index does not fit in it (see ``view``)."""
 OFFSET_STEP = 1000.0
 """Offsets are multiples of this many scene units."""
+FRAME_VLR_USER, FRAME_VLR_RECORD = "d2hc", 1
+"""The VLR holding the product frame (``LasLayout.frame_json``)."""
 
 _INT32_MAX = np.iinfo(np.int32).max
 _INT32_MIN = np.iinfo(np.int32).min
@@ -83,6 +86,9 @@ class LasLayout:
     view_overflow: bool = False
     """Some view index is >= 65535: ``point_source_id`` holds at most 65535 and an extra
     ``view`` uint32 dimension holds each point's full view index."""
+    frame_json: str | None = None
+    """How the coordinates relate to the scene (d2hc's product frame as JSON), written into a
+    VLR of user id "d2hc", record 1; None = none written."""
 
     def __post_init__(self) -> None:
         for name, values in (("scale", self.scale), ("offset", self.offset)):
@@ -173,6 +179,13 @@ def _las_header(layout: LasLayout) -> laspy.LasHeader:
     header.scales = np.array(layout.scale)
     header.offsets = np.array(layout.offset)
     header.generating_software = "d2hc"
+    # without a CRS the coordinates are the scene's local ground frame: say so where LAS
+    # readers show it (lasinfo, CloudCompare's header view)
+    header.system_identifier = "d2hc" if layout.crs_wkt is not None else "d2hc local ground frame"
+    if layout.frame_json is not None:
+        header.vlrs.append(laspy.VLR(user_id=FRAME_VLR_USER, record_id=FRAME_VLR_RECORD,
+                                     description="d2hc product frame (JSON)",
+                                     record_data=layout.frame_json.encode()))
     dims = [laspy.ExtraBytesParams(name, type_name) for name, type_name in layout.extra_dims]
     if layout.view_overflow:
         dims.append(laspy.ExtraBytesParams("view", "uint32", description="full view index"))
@@ -382,12 +395,14 @@ def _product_points(chunk: np.ndarray, to_product, path: Path) -> np.ndarray:
 
 def ply_to_las(ply_path: str | os.PathLike, las_path: str | os.PathLike,
                to_product: Callable[[np.ndarray], np.ndarray] | None = None,
-               crs_wkt: str | None = None, chunk_points: int = 1 << 20) -> int:
+               crs_wkt: str | None = None, chunk_points: int = 1 << 20,
+               frame_json: str | None = None) -> int:
     """Stream a merged PLY (``pipeline.io.ply`` layout) into a LAS/LAZ file; returns the count.
 
     ``to_product``: (N, 3) float64 world points -> (N, 3) float64 product coordinates (a
     ground-frame or CRS transform), called twice per chunk (a first pass finds the bounds the
-    layout needs, a second writes); None = identity. ``crs_wkt``: see ``las_layout``.
+    layout needs, a second writes); None = identity. ``crs_wkt``: see ``las_layout``;
+    ``frame_json``: see ``LasLayout``.
     ``las_path`` ends in ``.laz`` (compressed) or ``.las``. Memory: about 180 bytes per point
     of ``chunk_points`` (190 MiB at the default), whatever the point count
     (``bench/las_memory.py``). ValueError naming the file for a PLY without x/y/z, with
@@ -413,7 +428,8 @@ def ply_to_las(ply_path: str | os.PathLike, las_path: str | os.PathLike,
                 raise ValueError(f"{ply_path}: negative view index {chunk['view'].min()}")
             max_view = max(max_view, int(chunk["view"].max()))
     try:
-        layout = las_layout(lo, hi, columns.extra_dims, crs_wkt=crs_wkt, max_view=max_view)
+        layout = dataclasses.replace(las_layout(lo, hi, columns.extra_dims, crs_wkt=crs_wkt,
+                                                max_view=max_view), frame_json=frame_json)
     except ValueError as exc:
         raise ValueError(f"{ply_path}: {exc}") from exc
     with LasWriter(las_path, layout) as writer:
@@ -432,7 +448,8 @@ def read_las(path: str | os.PathLike) -> dict:
     Returns: ``points`` (N, 3) float64; ``colors`` (N, 3) uint8 (RGB >> 8); ``point_source_id``
     (N,) uint16; ``view`` (N,) int64 (the ``view`` dimension where present, else
     ``point_source_id``); ``extra`` name -> (N,) of every extra-bytes dimension; ``crs_wkt``
-    the file's CRS as WKT, or None. FileNotFoundError / ValueError naming the file.
+    the file's CRS as WKT, or None; ``frame_json`` the d2hc product frame VLR, or None;
+    ``system_identifier`` the header's. FileNotFoundError / ValueError naming the file.
     """
     path = Path(path)
     if not path.is_file():
@@ -444,6 +461,8 @@ def read_las(path: str | os.PathLike) -> dict:
     extra = {name: np.asarray(las[name]) for name in las.point_format.extra_dimension_names}
     source_id = np.asarray(las.point_source_id)
     crs = las.header.parse_crs()
+    frame = next((v.record_data.decode() for v in las.header.vlrs
+                  if v.user_id == FRAME_VLR_USER and v.record_id == FRAME_VLR_RECORD), None)
     return {"points": np.stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)],
                                axis=1).astype(np.float64).reshape(-1, 3),
             "colors": (np.stack([np.asarray(las[c]) for c in _COLOURS], axis=1) >> 8)
@@ -451,7 +470,9 @@ def read_las(path: str | os.PathLike) -> dict:
             "point_source_id": source_id,
             "view": np.asarray(extra.get("view", source_id)).astype(np.int64),
             "extra": extra,
-            "crs_wkt": None if crs is None else crs.to_wkt()}
+            "crs_wkt": None if crs is None else crs.to_wkt(),
+            "frame_json": frame,
+            "system_identifier": las.header.system_identifier}
 
 
 def read_las_point_count(path: str | os.PathLike) -> int:

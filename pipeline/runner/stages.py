@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import io
+import json
 import logging
 import os
 import resource
@@ -445,8 +446,9 @@ def merge_task(ctx: RunContext, tile_ids: tuple[str, ...], *after) -> TaskReport
         products = ProductFrame.from_dict(ctx.product_frame)
         for fmt, path in paths.items():
             if fmt != "ply":
+                frame = {k: v for k, v in products.to_dict().items() if k != "crs_wkt"}
                 ply_to_las(paths["ply"], path, to_product=products.from_file,
-                           crs_wkt=products.crs_wkt)
+                           crs_wkt=products.crs_wkt, frame_json=json.dumps(frame))
         if "ply" not in merge.formats:
             paths["ply"].unlink()
         for fmt in {"laz", "las"} - set(merge.formats):     # of an earlier config

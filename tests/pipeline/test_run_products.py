@@ -42,6 +42,8 @@ def test_a_run_ends_in_laz_dsm_ortho_and_report(reference_run, run_scene):
     assert len(las["points"]) == len(ply) == summary.num_points > 0
     frame = product_frame(out)
     assert frame.is_local and las["crs_wkt"] is None
+    assert las["system_identifier"] == "d2hc local ground frame"
+    assert ProductFrame.from_dict(json.loads(las["frame_json"])).to_dict() == frame.to_dict()
     np.testing.assert_allclose(las["points"], frame.from_file(ply.points), atol=0.0006)
     np.testing.assert_array_equal(las["colors"], ply.colors)
     np.testing.assert_array_equal(las["point_source_id"], ply.attributes["view"])
