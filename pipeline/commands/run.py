@@ -1,4 +1,5 @@
-"""``d2hc run SCENE OUT``: the whole tiled pipeline (infer, filter, tile, fuse, merge) on Dask.
+"""``d2hc run SCENE OUT``: the whole tiled pipeline (infer, filter, tile, fuse, merge, dsm, ortho,
+report) on Dask.
 
 Exit status: 0 when every stage finished; 3 when the run is incomplete (some views or tiles
 failed: ``d2hc status OUT`` lists them; rerunning retries them); 2 for a usage or config error
