@@ -71,6 +71,26 @@ def test_worker_killed_mid_infer_leaves_outputs_identical(run_scene, reference_r
     _assert_same_outputs(out, reference_run[0])
 
 
+def test_worker_killed_mid_ortho_leaves_the_rasters_identical(run_scene, reference_run,
+                                                              tmp_path):
+    from pipeline.io.geotiff import read_raster
+
+    out, flag = tmp_path / "out", tmp_path / "killed"
+    shutil.copytree(reference_run[0], out)
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                      dashboard_address=None) as cluster, Client(cluster) as client:
+        # the orthophoto's tile task dies as it starts, after the scene's gains are written
+        client.register_plugin(KillWorkerOnce("ortho-t_", str(out / "done/ortho/gains.json"),
+                                              str(flag)))
+        summary = run_pipeline(run_scene[0], out, run_config(), restart_from="dsm",
+                               client=client)
+    assert flag.exists(), "no worker was killed"
+    assert summary.complete
+    for name in ("dsm.tif", "ortho.tif"):
+        np.testing.assert_array_equal(read_raster(out / name)[0],
+                                      read_raster(reference_run[0] / name)[0], err_msg=name)
+
+
 def test_unreadable_image_is_recorded_and_the_rest_completes(run_scene, reference_run, tmp_path,
                                                              capsys):
     scene = tmp_path / "scene"
