@@ -154,6 +154,13 @@ class Scene:
         """A copy with ``views`` replaced."""
         return replace(self, views=tuple(views))
 
+    def file_cam_from_world(self, index: int) -> np.ndarray:
+        """(4, 4) cam_from_world of view ``index`` in file coordinates (undoes ``recentred``:
+        t = t' - R world_offset)."""
+        T = self.views[index].cam_from_world.copy()
+        T[:3, 3] = T[:3, 3] - T[:3, :3] @ self.world_offset
+        return T
+
     def to_file_coordinates(self, points_world: np.ndarray) -> np.ndarray:
         """(..., 3) scene points -> (..., 3) float64 file coordinates (adds ``world_offset``)."""
         return np.asarray(points_world, dtype=np.float64) + self.world_offset

@@ -4,7 +4,8 @@ Output::
 
     images/%08d.jpg|png   the file copied when the view reads it unchanged, else the resized
                           and cropped image re-encoded (JPEG quality ``jpeg_quality`` or PNG)
-    cams/%08d_cam.txt     K and cam_from_world of the view as read, four depth numbers
+    cams/%08d_cam.txt     K and cam_from_world of the view as read (in the input's coordinates:
+                          a recentred scene's offset is put back), four depth numbers
     pair.txt              the view's neighbours, ids = view indices
     view_names.json       {"%08d": original view name}, so names survive a round trip
 
@@ -53,7 +54,7 @@ def write_mvsnet_scene(scene: Scene, out_dir: str | os.PathLike, depth_num: int 
             shutil.copyfile(source, target)
         else:
             write_image(target, read_image(view), jpeg_quality=jpeg_quality)
-        write_cam_file(out / "cams" / f"{stem}_cam.txt", view.cam_from_world, view.K,
+        write_cam_file(out / "cams" / f"{stem}_cam.txt", scene.file_cam_from_world(k), view.K,
                        view.depth_min, view.depth_max, depth_num)
     write_pair_file(out / "pair.txt", {k: list(v.neighbors) for k, v in enumerate(scene.views)})
     (out / NAMES_FILE).write_text(json.dumps(names, indent=1) + "\n")

@@ -81,3 +81,15 @@ def test_the_dsm_is_the_same_moved(runs):
     both = np.isfinite(near) & np.isfinite(far)
     assert both.mean() > 0.5 and (np.isfinite(near) == np.isfinite(far)).mean() > 0.99
     assert (np.abs(far[both] - 300.0 - near[both]) < 1e-3).mean() > 0.99
+
+
+def test_an_exported_scene_keeps_the_file_coordinates(runs, tmp_path):
+    from pipeline.writers.mvsnet import write_mvsnet_scene
+
+    scene = read_scene(runs[2])
+    write_mvsnet_scene(scene, tmp_path / "export")
+    for k, view in enumerate(scene.views):
+        written = read_cam_file(tmp_path / "export" / "cams" / f"{k:08d}_cam.txt")
+        original = read_cam_file(runs[2] / "cams" / f"{view.name}_cam.txt")
+        np.testing.assert_allclose(written.cam_from_world, original.cam_from_world, rtol=0,
+                                   atol=1e-6)
