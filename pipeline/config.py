@@ -226,11 +226,15 @@ class MergeSection:
             raise ValueError(f"merge.formats: expected one or more of ply, laz, las, each once; "
                              f"got {list(self.formats)}")
 
+    def path(self, out, fmt: CloudFormat) -> Path:
+        """The merged cloud of format ``fmt`` in run folder ``out`` (LAS / LAZ take the PLY's
+        stem)."""
+        return (Path(out) / self.file_name).with_suffix(f".{fmt}")
+
     def paths(self, out) -> dict[str, Path]:
-        """Format -> the merged cloud's path in run folder ``out`` (the PLY always: the others
-        are converted from it)."""
-        ply = Path(out) / self.file_name
-        return {"ply": ply, **{f: ply.with_suffix(f".{f}") for f in self.formats if f != "ply"}}
+        """Format -> the merged cloud's path in run folder ``out``: the formats asked for, and
+        the PLY always (the others are converted from it)."""
+        return {f: self.path(out, f) for f in ("ply", *self.formats)}
 
 
 @dataclass(frozen=True)

@@ -22,6 +22,7 @@ import cv2
 import numpy as np
 from PIL import Image
 
+from pipeline.io.atomic import write_bytes_atomic
 from pipeline.io.pfm import read_pfm
 from pipeline.scene import ImageTransform, View
 
@@ -121,3 +122,20 @@ def write_image(path: str | os.PathLike, rgb: np.ndarray, jpeg_quality: int = 95
         ".jpg", ".jpeg") else []
     if not cv2.imwrite(str(path), np.ascontiguousarray(rgb[..., ::-1]), params):
         raise ValueError(f"{path}: cannot write image")
+
+
+def write_png(path: str | os.PathLike, image) -> None:
+    """Write a uint8 image (H, W) gray, (H, W, 3) RGB or (H, W, 4) RGBA as PNG, atomically."""
+    path = Path(path)
+    image = np.asarray(image)
+    if image.dtype != np.uint8 or not (image.ndim == 2 or (image.ndim == 3
+                                                           and image.shape[2] in (3, 4))):
+        raise ValueError(f"{path}: expected a uint8 (H, W), (H, W, 3) or (H, W, 4) image, got "
+                         f"{image.dtype} {image.shape}")
+    if image.ndim == 3:
+        code = cv2.COLOR_RGB2BGR if image.shape[2] == 3 else cv2.COLOR_RGBA2BGRA
+        image = cv2.cvtColor(np.ascontiguousarray(image), code)
+    ok, encoded = cv2.imencode(".png", image)
+    if not ok:
+        raise ValueError(f"{path}: OpenCV could not encode the image as PNG")
+    write_bytes_atomic(path, encoded.tobytes())

@@ -18,6 +18,7 @@ Convention:
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 
 import numpy as np
@@ -88,6 +89,12 @@ class ProductFrame:
         """JSON-friendly form (floats round-trip exactly)."""
         return {"ground": self.ground.to_dict(), "offset": self.offset.tolist(),
                 "world_offset": self.world_offset.tolist(), "crs_wkt": self.crs_wkt}
+
+    def frame_json(self) -> str:
+        """The frame as JSON without the CRS (which files carry in their own CRS field): what
+        the GeoTIFF tag ``D2HC_PRODUCT_FRAME`` and the LAZ's d2hc VLR hold; ``from_dict`` of
+        it gives the frame back."""
+        return json.dumps({k: v for k, v in self.to_dict().items() if k != "crs_wkt"})
 
     @classmethod
     def from_dict(cls, data: dict) -> "ProductFrame":

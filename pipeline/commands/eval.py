@@ -126,18 +126,18 @@ def run(args: argparse.Namespace) -> int:
     from pipeline.product_eval import evaluate_dsm, evaluate_ortho
 
     pred_path, gt_path = _inputs(args)
-    out, parts = {}, {}
+    parts = {}
     if pred_path is not None:
-        out = parts["cloud"] = _cloud_metrics(args, pred_path, gt_path)
+        parts["cloud"] = _cloud_metrics(args, pred_path, gt_path)
     if args.dsm is not None:
         log.info("evaluating the DSM %s against %s", args.dsm, gt_path)
-        out["dsm"] = parts["dsm"] = evaluate_dsm(args.dsm, gt_path, args.gsd)
+        parts["dsm"] = evaluate_dsm(args.dsm, gt_path, args.gsd)
     if args.ortho is not None:
         log.info("evaluating the orthophoto %s against the truth of %s", args.ortho, args.synth)
-        out["ortho"] = parts["ortho"] = evaluate_ortho(args.ortho, args.synth, args.dsm)
+        parts["ortho"] = evaluate_ortho(args.ortho, args.synth, args.dsm)
     if args.write:
-        cloud = {k: v for k, v in parts.get("cloud", {}).items() if k not in ("dsm", "ortho")}
-        write_text_atomic(args.write, json.dumps({**parts, "cloud": cloud} if cloud else parts,
-                                                 indent=1))
-    print(json.dumps(out, indent=2))
+        write_text_atomic(args.write, json.dumps(parts, indent=1))
+    # the cloud's keys at the top level (as before the rasters), the rasters under their names
+    print(json.dumps({**parts.get("cloud", {}),
+                      **{k: v for k, v in parts.items() if k != "cloud"}}, indent=2))
     return 0

@@ -43,3 +43,21 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
 
 def write_text_atomic(path: str | os.PathLike, text: str) -> None:
     write_bytes_atomic(path, text.encode("utf-8"))
+
+
+def write_arrays_atomic(path: str | os.PathLike, array=None, **arrays) -> None:
+    """Write one array as ``.npy`` (``array``) or several named ones as ``.npz`` (``arrays``),
+    atomically. Serialised in memory first: ``np.save`` to a file hides a full disk in a short
+    write."""
+    import io
+
+    import numpy as np
+
+    if (array is None) == (not arrays):
+        raise TypeError("write_arrays_atomic: give one array or named arrays, not both")
+    buffer = io.BytesIO()
+    if array is not None:
+        np.save(buffer, array)
+    else:
+        np.savez(buffer, **arrays)
+    write_bytes_atomic(path, buffer.getvalue())

@@ -1,4 +1,5 @@
-"""Cloud-Optimized GeoTIFF rasters (DSM, orthophoto) and PNG previews, written atomically.
+"""Cloud-Optimized GeoTIFF rasters (DSM, orthophoto), written atomically (previews: PNG via
+``pipeline.image_io.write_png``).
 
 Convention:
     A raster's georeferencing is a ``tiling.raster.RasterGrid``: north-up square cells on the
@@ -30,7 +31,6 @@ from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Literal
 
-import cv2
 import numpy as np
 import rasterio
 from rasterio.crs import CRS
@@ -38,7 +38,7 @@ from rasterio.enums import ColorInterp
 from rasterio.errors import CRSError
 from rio_cogeo.cogeo import cog_validate
 
-from pipeline.io.atomic import temporary_name, write_bytes_atomic
+from pipeline.io.atomic import temporary_name
 from tiling.raster import RasterGrid
 
 FRAME_TAG = "D2HC_FRAME"
@@ -204,23 +204,6 @@ def read_raster(path: str | os.PathLike) -> tuple[np.ndarray, RasterGrid, str | 
     if np.issubdtype(data.dtype, np.floating) and nodata is not None and not np.isnan(nodata):
         data[data == nodata] = np.nan
     return (data[0] if data.shape[0] == 1 else data), grid, crs_wkt, tags
-
-
-def write_png(path: str | os.PathLike, image) -> None:
-    """Write a uint8 image (H, W) gray, (H, W, 3) RGB or (H, W, 4) RGBA as PNG, atomically."""
-    path = Path(path)
-    image = np.asarray(image)
-    if image.dtype != np.uint8 or not (image.ndim == 2 or (image.ndim == 3
-                                                           and image.shape[2] in (3, 4))):
-        raise ValueError(f"{path}: expected a uint8 (H, W), (H, W, 3) or (H, W, 4) image, got "
-                         f"{image.dtype} {image.shape}")
-    if image.ndim == 3:
-        code = cv2.COLOR_RGB2BGR if image.shape[2] == 3 else cv2.COLOR_RGBA2BGRA
-        image = cv2.cvtColor(np.ascontiguousarray(image), code)
-    ok, encoded = cv2.imencode(".png", image)
-    if not ok:
-        raise ValueError(f"{path}: OpenCV could not encode the image as PNG")
-    write_bytes_atomic(path, encoded.tobytes())
 
 
 def is_valid_cog(path: str | os.PathLike) -> bool:

@@ -28,10 +28,10 @@ from pipeline.io.atomic import write_text_atomic
 from pipeline.report.html import Markup, missing, page
 from pipeline.report.inputs import TASKS_FILE, latest_run, read_task_records
 from pipeline.report.sections import SECTIONS, Images, RunFolder, header, page_title
+from pipeline.runner.tileplan import REPORT_FILE
 
 log = logging.getLogger("d2hc.report")
 
-REPORT_FILE = "report.html"
 FILES_DIR = "report_files"
 
 

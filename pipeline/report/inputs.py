@@ -290,14 +290,14 @@ def products(out: Path, config: dict, merge_record: dict | None) -> list[Product
     in ``RunStore.config``; {} = the defaults), in a fixed order, absent ones with
     ``size_bytes`` None; then ``eval.json`` when present. The merged clouds are named after
     ``merge.file_name`` (LAS / LAZ take its stem) and share the merge record's point count."""
-    merge = config.get("merge") or {}
-    cloud = Path(merge.get("file_name") or "merged.ply")
-    formats = list(merge.get("formats") or ("ply", "laz"))
+    from configs.loader import build_dataclass
+    from pipeline.config import MergeSection
+
+    merge = build_dataclass(MergeSection, config.get("merge") or {}, where="merge")
     points = (merge_record or {}).get("num_points")
     points = None if points is None else int(points)
-    entries = [(cloud.name, "point cloud (PLY)", points)]
-    entries += [(cloud.with_suffix(f".{f}").name, f"point cloud ({f.upper()})", points)
-                for f in formats if f != "ply"]
+    entries = [(path.name, f"point cloud ({fmt.upper()})", points)
+               for fmt, path in merge.paths(out).items()]
     if (config.get("dsm") or {}).get("enabled", True):
         entries += [(DSM_FILE, "digital surface model (GeoTIFF)", None),
                     (DSM_PREVIEW, "DSM hillshade preview (PNG)", None)]

@@ -42,11 +42,12 @@ from pipeline.disk import (RunFolderError, check_run_folder, disk_error_message,
 from pipeline.io.atomic import write_text_atomic
 from pipeline.runner import cluster as clusters
 from pipeline.runner import plan as planning
+from pipeline.runner import raster_stages
 from pipeline.runner.execute import DependencyFailed, Outcome, Progress, run_in_process, run_on_dask
 from pipeline.runner.tasks import TASK_LOG_FILE, RunContext, TaskReport
-from pipeline.runner.tileplan import (GAINS_KEY, MOSAIC_KEY, ORTHO_GAINS, RASTER_DIR,
-                                     raster_products, read_tile_plan, stage_totals,
-                                     tile_keys_path, tile_path)
+from pipeline.runner.tileplan import (DSM_FILE, GAINS_KEY, MOSAIC_KEY, ORTHO_FILE, ORTHO_GAINS,
+                                     RASTER_DIR, REPORT_FILE, raster_products, read_tile_plan,
+                                     stage_totals, tile_keys_path, tile_path)
 from pipeline.scene import Scene
 from pipeline.store import STAGE_NAMES, FailureRecord, RunStore
 from tiling import ProductFrame, crs_ground_frame, ground_frame_from_cameras
@@ -93,18 +94,13 @@ class RunSummary:
     scheduler: str
     failures: tuple[FailureRecord, ...] = ()
     reports: tuple[TaskReport, ...] = field(default=(), repr=False)
+    products: tuple[Path, ...] = ()
+    """The product files the run folder holds: merged clouds, DSM, orthophoto, report."""
 
     @property
     def exit_status(self) -> int:
         return EXIT_COMPLETE if self.complete else EXIT_INCOMPLETE
 
-    @property
-    def products(self) -> list[Path]:
-        """The product files the run folder holds now: clouds, rasters, report."""
-        names = [f"{Path(self.merged.name).stem}.{f}" for f in ("ply", "laz", "las")] \
-            if self.merged else []
-        names += ["dsm.tif", "ortho.tif", "report.html"]
-        return [self.out / n for n in names if (self.out / n).is_file()]
 
 
 # --- preparing the run folder -------------------------------------------------------------------
@@ -322,16 +318,10 @@ def _verify(phases: _Phases) -> None:
     if damaged:
         log.warning("%d views had missing or corrupt chunks and are redone: %s", len(damaged),
                     damaged[:20])
-    def ply_matches(path: Path, stage: str, key: str) -> bool:   # the count its marker holds
+    def counts_match(path: Path, stage: str, key: str) -> bool:  # the count its marker holds
         try:
-            count = read_ply_header(path).count
-        except (OSError, ValueError):
-            return False
-        return count == (store.done_record(stage, key) or {}).get("num_points")
-
-    def las_matches(path: Path, stage: str, key: str) -> bool:
-        try:
-            count = read_las_point_count(path)
+            count = (read_ply_header(path).count if path.suffix == ".ply"
+                     else read_las_point_count(path))
         except (OSError, ValueError):
             return False
         return count == (store.done_record(stage, key) or {}).get("num_points")
@@ -344,17 +334,15 @@ def _verify(phases: _Phases) -> None:
         return keys.shape == ((store.done_record("fuse", tile_id) or {}).get("num_points"),)
 
     for tile_id in store.done_keys("fuse"):
-        if not (ply_matches(tile_path(run.ctx.out, tile_id), "fuse", tile_id)
+        if not (counts_match(tile_path(run.ctx.out, tile_id), "fuse", tile_id)
                 and keys_match(tile_id)):
             log.warning("tile %s: its PLY or merge keys are missing or damaged; it is fused again",
                         tile_id)
             store.forget("fuse", tile_id)
+    merge = run.ctx.config.merge
     if store.is_done("merge", "run"):
-        for fmt, path in run.ctx.config.merge.paths(run.ctx.out).items():
-            if fmt == "ply" and "ply" not in run.ctx.config.merge.formats:
-                continue
-            if not (ply_matches(path, "merge", "run") if fmt == "ply"
-                    else las_matches(path, "merge", "run")):
+        for path in (merge.path(run.ctx.out, fmt) for fmt in merge.formats):
+            if not counts_match(path, "merge", "run"):
                 log.warning("%s is missing or damaged; it is merged again", path)
                 store.restart_from("merge")
                 break
@@ -436,9 +424,11 @@ def _raster_phases(phases: _Phases) -> None:
             store.forget(stage, MOSAIC_KEY)
             if stage == "dsm":
                 store.restart_from("ortho")
-            total = len(plan.tiles) + (2 if stage == "ortho" else 1)
+            views_of = (raster_stages.ortho_view_sets(ctx, store, run.scene, plan)
+                        if stage == "ortho" else None)
+            total = stage_totals(len(run.scene), plan, store.config)[stage]
             phases.execute(planning.plan_rasters(ctx, stage, plan, pending, gains,
-                                                 planning.run_token()),
+                                                 planning.run_token(), views_of),
                            {stage: (total - len(pending) - 1 - gains, total)})
         if not store.is_done(stage, MOSAIC_KEY):
             return
@@ -480,14 +470,17 @@ def summarize(run: PreparedRun, phases: _Phases | None, elapsed_s: float,
     complete = all(s.total is not None and s.done == s.total for s in stages)
     merge_record = store.done_record("merge", "run") if store.is_done("merge", "run") else None
     merge = ctx.config.merge
-    merged = merge.paths(ctx.out)[merge.formats[0]] if merge_record else None
+    merged = merge.path(ctx.out, merge.formats[0]) if merge_record else None
+    products = [merge.path(ctx.out, f) for f in merge.formats]
+    products += [Path(ctx.out) / name for name in (DSM_FILE, ORTHO_FILE, REPORT_FILE)]
     return RunSummary(out=Path(ctx.out), scene=Path(ctx.scene_path), num_views=num_views,
                       height=height, width=width, stages=tuple(stages),
                       num_tiles=0 if plan is None else len(plan.tiles),
                       num_points=int(merge_record["num_points"]) if merge_record else 0,
                       merged=merged, complete=complete, elapsed_s=elapsed_s, scheduler=scheduler,
                       failures=tuple(store.failures()),
-                      reports=tuple(phases.reports) if phases else ())
+                      reports=tuple(phases.reports) if phases else (),
+                      products=tuple(p for p in products if p.is_file()))
 
 
 def run_pipeline(scene_path: str | os.PathLike, out: str | os.PathLike, config: RunConfig,

@@ -96,10 +96,10 @@ def plan_merge(ctx: RunContext, tile_plan, token: str) -> list[Task]:
 
 
 def plan_rasters(ctx: RunContext, stage: str, tile_plan, tiles: Sequence, gains: bool,
-                 token: str) -> list[Task]:
+                 token: str, views_of: dict | None = None) -> list[Task]:
     """Tasks of a raster stage ("dsm" or "ortho"): (ortho, with ``gains``) the scene's exposure
-    gains first, one task per ``tiles`` entry after them, then the mosaic of every tile of
-    ``tile_plan`` after those."""
+    gains first, one task per ``tiles`` entry after them (ortho: reading the views
+    ``views_of[tile id]``), then the mosaic of every tile of ``tile_plan`` after those."""
     tasks, first = [], ()
     if stage == "ortho" and gains:
         views = tuple(v for t in tile_plan.tiles for v in t.views)
@@ -107,7 +107,8 @@ def plan_rasters(ctx: RunContext, stage: str, tile_plan, tiles: Sequence, gains:
                           raster_stages.ortho_gains_task, (ctx, tuple(sorted(set(views))))))
         first = (tasks[0].key,)
     tile_func = raster_stages.dsm_task if stage == "dsm" else raster_stages.ortho_task
-    tiles = [Task(_key(stage, t.id, token), stage, (t.id,), tile_func, (ctx, t.id), first)
+    tiles = [Task(_key(stage, t.id, token), stage, (t.id,), tile_func,
+                  (ctx, t.id) if stage == "dsm" else (ctx, t.id, views_of[t.id]), first)
              for t in tiles]
     mosaic_func = (raster_stages.dsm_mosaic_task if stage == "dsm"
                    else raster_stages.ortho_mosaic_task)

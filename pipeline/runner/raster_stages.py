@@ -20,8 +20,7 @@ marker.
 
 from __future__ import annotations
 
-import io
-import json
+import dataclasses
 import logging
 import time
 from pathlib import Path
@@ -29,14 +28,15 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.disk import is_disk_error
-from pipeline.io.atomic import write_bytes_atomic
-from pipeline.runner.stages import median_gsd_m, task_report, worker_scene
+from pipeline.io.atomic import write_arrays_atomic
+from pipeline.runner.stages import task_report, worker_scene
 from pipeline.runner.tasks import RunContext, TaskReport
 from pipeline.runner.tileplan import (COVERAGE, DSM_FILE, DSM_FILLED, DSM_PREVIEW, GAINS_KEY,
                                      MOSAIC_KEY, ORTHO_FILE, ORTHO_GAINS, ORTHO_PREVIEW,
-                                     RASTER_DIR, block_path, read_tile_plan, tile_path)
+                                     RASTER_DIR, TilePlan, block_path, read_tile_plan,
+                                     tile_path)
 from pipeline.store import RunStore
-from tiling import ProductFrame
+from tiling import assign_views_to_tiles
 from tiling.raster import RasterGrid
 
 log = logging.getLogger(__name__)
@@ -45,29 +45,29 @@ DSM_NODATA = -9999.0
 PREVIEW_MAX_PX = 2048
 
 
-def tile_raster(ctx: RunContext, tile_id: str):
-    """(the scene's RasterGrid, the part of it in tile ``tile_id``'s core or None)."""
+def raster_plan(ctx: RunContext) -> TilePlan:
+    """The run's tile plan; RuntimeError when it has no raster (made with the DSM off)."""
     plan = read_tile_plan(ctx.out)
     if plan is None or plan.raster is None:
         raise RuntimeError(f"{ctx.out}: the tile plan has no raster (rerun with --restart-from "
                            "tile)")
-    products = ProductFrame.from_dict(ctx.product_frame)
+    return plan
+
+
+def tile_raster(ctx: RunContext, plan: TilePlan, tile_id: str) -> RasterGrid | None:
+    """The part of ``plan``'s raster in tile ``tile_id``'s core (None: no cell)."""
     core = plan.grid.core_bounds()[plan.grid.index_of_id(tile_id)]
-    return plan.raster, plan.raster.sub_grid(products.uv_to_xy(core))
+    return plan.raster.sub_grid(ctx.products.uv_to_xy(core))
 
 
 def _save_block(path: Path, **arrays) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    buffer = io.BytesIO()          # np.savez to a file hides ENOSPC in a short write
-    np.savez(buffer, **arrays)
-    write_bytes_atomic(path, buffer.getvalue())
+    write_arrays_atomic(path, **arrays)
 
 
 def _save_array(path: Path, array: np.ndarray) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    buffer = io.BytesIO()
-    np.save(buffer, array)
-    write_bytes_atomic(path, buffer.getvalue())
+    write_arrays_atomic(path, array)
 
 
 def _block_offset(raster: RasterGrid, sub: RasterGrid | None) -> tuple[int, int]:
@@ -76,9 +76,7 @@ def _block_offset(raster: RasterGrid, sub: RasterGrid | None) -> tuple[int, int]
 
 def _tags(ctx: RunContext, what: str) -> dict:
     """GeoTIFF tags: what the raster is and the product frame (eval maps clouds with it)."""
-    frame = ProductFrame.from_dict(ctx.product_frame).to_dict()
-    frame.pop("crs_wkt")
-    return {"D2HC_PRODUCT": what, "D2HC_PRODUCT_FRAME": json.dumps(frame)}
+    return {"D2HC_PRODUCT": what, "D2HC_PRODUCT_FRAME": ctx.products.frame_json()}
 
 
 def _run_keyed(stage: str, key: str, ctx: RunContext, work) -> TaskReport:
@@ -108,14 +106,15 @@ def dsm_task(ctx: RunContext, tile_id: str, *after) -> TaskReport:
     from pipeline.io.ply import read_ply
 
     def work(store):
-        raster, sub = tile_raster(ctx, tile_id)
+        plan = raster_plan(ctx)
+        sub = tile_raster(ctx, plan, tile_id)
         if sub is None:
             heights, counts = np.zeros((0, 0), np.float32), np.zeros((0, 0), np.int32)
         else:
             points = read_ply(tile_path(ctx.out, tile_id)).points
-            xyz = ProductFrame.from_dict(ctx.product_frame).from_file(points)
+            xyz = ctx.products.from_file(points)
             heights, counts = cell_heights(xyz[:, :2], xyz[:, 2], sub, ctx.config.dsm.percentile)
-        row, col = _block_offset(raster, sub)
+        row, col = _block_offset(plan.raster, sub)
         _save_block(block_path(ctx.out, "dsm", tile_id), heights=heights, counts=counts,
                     row=row, col=col)
         return {"cells": int(np.isfinite(heights).sum())}
@@ -123,11 +122,10 @@ def dsm_task(ctx: RunContext, tile_id: str, *after) -> TaskReport:
     return _run_keyed("dsm", tile_id, ctx, work)
 
 
-def _mosaic(ctx: RunContext, stage: str, tile_ids, fields: dict) -> dict[str, np.ndarray]:
+def _mosaic(ctx: RunContext, raster: RasterGrid, stage: str, tile_ids, fields: dict
+            ) -> dict[str, np.ndarray]:
     """The blocks of ``tile_ids`` pasted into whole-raster arrays; ``fields`` name -> (fill,
     dtype, extra trailing shape)."""
-    plan = read_tile_plan(ctx.out)
-    raster = plan.raster
     out = {name: np.full((raster.height, raster.width, *shape), fill, dtype)
            for name, (fill, dtype, shape) in fields.items()}
     for tile_id in tile_ids:
@@ -156,18 +154,19 @@ def dsm_mosaic_task(ctx: RunContext, tile_ids: tuple[str, ...], *after) -> TaskR
     """Paste the tiles' DSM blocks, fill holes up to ``dsm.fill_max_cells`` and write
     ``OUT/dsm.tif``, its hillshade preview and the filled array for the orthophoto."""
     from fusion.dsm import fill_holes, hillshade
-    from pipeline.io.geotiff import write_cog, write_png
+    from pipeline.image_io import write_png
+    from pipeline.io.geotiff import write_cog
 
     def work(store):
-        plan = read_tile_plan(ctx.out)
-        heights = _mosaic(ctx, "dsm", tile_ids, {"heights": (np.nan, np.float32, ())})["heights"]
+        plan = raster_plan(ctx)
+        heights = _mosaic(ctx, plan.raster, "dsm", tile_ids,
+                          {"heights": (np.nan, np.float32, ())})["heights"]
         filled = fill_holes(heights, ctx.config.dsm.fill_max_cells).astype(np.float32)
         out = Path(ctx.out)
-        products = ProductFrame.from_dict(ctx.product_frame)
+        products = ctx.products
         tags = {**_tags(ctx, "dsm"), "D2HC_PERCENTILE": str(ctx.config.dsm.percentile)}
-        gsd = median_gsd_m(store, worker_scene(ctx), plan.views)
-        if gsd is not None:
-            tags["D2HC_GSD_M"] = repr(gsd)
+        if plan.gsd_m is not None:
+            tags["D2HC_GSD_M"] = repr(plan.gsd_m)
         write_cog(out / DSM_FILE, np.where(np.isfinite(filled), filled, DSM_NODATA)
                   .astype(np.float32), plan.raster, products.crs_wkt, nodata=DSM_NODATA,
                   tags=tags)
@@ -183,7 +182,7 @@ def dsm_mosaic_task(ctx: RunContext, tile_ids: tuple[str, ...], *after) -> TaskR
 
 
 # --- ortho ------------------------------------------------------------------------------------
-def _camera(ctx: RunContext, store: RunStore, scene, v: int) -> tuple:
+def _camera(store: RunStore, scene, v: int) -> tuple:
     """(K, cam_from_world, image, filtered depth) of view ``v``: what ``fusion.ortho`` takes."""
     from pipeline.image_io import read_image
 
@@ -195,7 +194,7 @@ def _cell_points(ctx: RunContext, heights: np.ndarray, centres: np.ndarray):
     """(valid (h, w) bool, (n, 3) scene points) of the DSM cells with a height."""
     valid = np.isfinite(heights)
     product = np.concatenate([centres[valid], heights[valid][:, None]], axis=1)
-    return valid, ProductFrame.from_dict(ctx.product_frame).to_world(product)
+    return valid, ctx.products.to_world(product)
 
 
 def ortho_gains_task(ctx: RunContext, views: tuple[int, ...], *after) -> TaskReport:
@@ -209,49 +208,47 @@ def ortho_gains_task(ctx: RunContext, views: tuple[int, ...], *after) -> TaskRep
         config = ctx.config.ortho
         gains = np.ones((store.shape[0], 3))
         if config.exposure_correction and views:
-            raster = read_tile_plan(ctx.out).raster
+            raster = raster_plan(ctx).raster
             stride = max(1, int(np.ceil(np.sqrt(raster.width * raster.height
                                                 / config.exposure_sample_cells))))
             dsm = np.load(Path(ctx.out) / RASTER_DIR / DSM_FILLED, mmap_mode="r")
             _, points = _cell_points(ctx, np.asarray(dsm[::stride, ::stride], np.float64),
                                      raster.centres()[::stride, ::stride])
             scene = worker_scene(ctx)
-            up = ProductFrame.from_dict(ctx.product_frame).ground.up_world
+            up = ctx.products.ground.up_world
             gains[list(views)] = estimate_view_gains(
-                points, (_camera(ctx, store, scene, v) for v in views), up, config)
+                points, (_camera(store, scene, v) for v in views), up, config)
         _save_array(Path(ctx.out) / RASTER_DIR / ORTHO_GAINS, gains)
         return {"views": len(views)}
 
     return _run_keyed("ortho", GAINS_KEY, ctx, work)
 
 
-def ortho_views(ctx: RunContext, store: RunStore, scene, sub: RasterGrid) -> list[int]:
-    """The views that may see a cell of ``sub``: those whose filtered points' ground bounds
-    come within a margin of it (two cells plus the depth tolerance at the deepest depth, how
-    far a view's surface can lie from a cell it sees), in view order."""
-    plan = read_tile_plan(ctx.out)
-    products = ProductFrame.from_dict(ctx.product_frame)
+def ortho_view_sets(ctx: RunContext, store: RunStore, scene, plan: TilePlan
+                    ) -> dict[str, tuple[int, ...]]:
+    """Per tile id of ``plan``, the views that may see a cell of its core: those whose filtered
+    points' ground bounds reach its halo of two cells plus the depth tolerance at the deepest
+    depth (how far a view's surface can lie from a cell it sees; ``assign_views_to_tiles``).
+    A view that sees none of a tile's cells only costs its reading there."""
     depths = [scene.views[v].depth_max or 0.0 for v in plan.views]
-    margin = 2 * sub.cell_m + 2 * ctx.config.ortho.depth_tolerance * max(depths, default=0.0)
-    u0, v0, u1, v1 = np.asarray(sub.bounds()) - np.tile(products.offset[:2], 2)
-    out = []
-    for v in plan.views:
-        b = store.read("ground_bounds", v)
-        if np.isfinite(b).all() and (b[0] <= u1 + margin and b[2] >= u0 - margin
-                                     and b[1] <= v1 + margin and b[3] >= v0 - margin):
-            out.append(v)
-    return out
+    margin = (2 * plan.raster.cell_m
+              + 2 * ctx.config.ortho.depth_tolerance * max(depths, default=0.0))
+    bounds = np.stack([store.read("ground_bounds", v) for v in plan.views])
+    assignment = assign_views_to_tiles(dataclasses.replace(plan.grid, halo_m=margin), bounds)
+    return {t.id: tuple(int(plan.views[i]) for i in assignment.views_of_tile(t.index))
+            for t in plan.tiles}
 
 
-def ortho_task(ctx: RunContext, tile_id: str, *after) -> TaskReport:
-    """The orthophoto cells of tile ``tile_id``: each filled DSM cell's point coloured from the
-    views that see it (``fusion.ortho``; visibility from their filtered depth), with the
-    scene's exposure gains."""
+def ortho_task(ctx: RunContext, tile_id: str, views: tuple[int, ...], *after) -> TaskReport:
+    """The orthophoto cells of tile ``tile_id``: each filled DSM cell's point coloured from
+    those of ``views`` (``ortho_view_sets``) that see it (``fusion.ortho``; visibility from
+    their filtered depth), with the scene's exposure gains."""
     from fusion.ortho import ortho_colors
 
     def work(store):
-        raster, sub = tile_raster(ctx, tile_id)
-        row, col = _block_offset(raster, sub)
+        plan = raster_plan(ctx)
+        sub = tile_raster(ctx, plan, tile_id)
+        row, col = _block_offset(plan.raster, sub)
         if sub is None:
             rgba, seen = np.zeros((0, 0, 4), np.uint8), np.zeros((0, 0), np.uint16)
         else:
@@ -259,11 +256,10 @@ def ortho_task(ctx: RunContext, tile_id: str, *after) -> TaskReport:
             heights = np.asarray(dsm[row:row + sub.height, col:col + sub.width], np.float64)
             valid, points = _cell_points(ctx, heights, sub.centres())
             scene = worker_scene(ctx)
-            views = ortho_views(ctx, store, scene, sub)
             gains = np.load(Path(ctx.out) / RASTER_DIR / ORTHO_GAINS)
-            up = ProductFrame.from_dict(ctx.product_frame).ground.up_world
-            result = ortho_colors(points, [_camera(ctx, store, scene, v) for v in views], up,
-                                  ctx.config.ortho, view_gain=gains[views])
+            up = ctx.products.ground.up_world
+            result = ortho_colors(points, [_camera(store, scene, v) for v in views], up,
+                                  ctx.config.ortho, view_gain=gains[list(views)])
             rgba = np.zeros((sub.height, sub.width, 4), np.uint8)
             seen = np.zeros((sub.height, sub.width), np.uint16)
             rgba[valid], seen[valid] = result.rgba, result.num_views
@@ -277,14 +273,15 @@ def ortho_task(ctx: RunContext, tile_id: str, *after) -> TaskReport:
 def ortho_mosaic_task(ctx: RunContext, tile_ids: tuple[str, ...], *after) -> TaskReport:
     """Paste the tiles' orthophoto blocks into ``OUT/ortho.tif`` (RGBA), its preview and the
     coverage map."""
-    from pipeline.io.geotiff import write_cog, write_png
+    from pipeline.image_io import write_png
+    from pipeline.io.geotiff import write_cog
 
     def work(store):
-        plan = read_tile_plan(ctx.out)
-        mosaic = _mosaic(ctx, "ortho", tile_ids, {"rgba": (0, np.uint8, (4,)),
-                                                  "num_views": (0, np.uint16, ())})
+        plan = raster_plan(ctx)
+        mosaic = _mosaic(ctx, plan.raster, "ortho", tile_ids,
+                         {"rgba": (0, np.uint8, (4,)), "num_views": (0, np.uint16, ())})
         out = Path(ctx.out)
-        products = ProductFrame.from_dict(ctx.product_frame)
+        products = ctx.products
         write_cog(out / ORTHO_FILE, np.moveaxis(mosaic["rgba"], -1, 0), plan.raster,
                   products.crs_wkt, tags=_tags(ctx, "ortho"))
         write_png(out / ORTHO_PREVIEW, _preview(mosaic["rgba"]))

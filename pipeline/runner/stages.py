@@ -15,8 +15,6 @@ caches keyed by the scene and by the model config plus the checkpoint's fingerpr
 from __future__ import annotations
 
 import dataclasses
-import io
-import json
 import logging
 import os
 import resource
@@ -37,13 +35,13 @@ from pipeline.disk import is_disk_error
 from pipeline.fingerprint import config_fingerprint, scene_fingerprint
 from pipeline.runner.tasks import RunContext, TaskReport
 from pipeline.inference import relative_depth_step
-from pipeline.io.atomic import write_bytes_atomic
+from pipeline.io.atomic import write_arrays_atomic
 from pipeline.runner.tileplan import (RASTER_DIR, TILE_DIR, TileEntry, TilePlan, raster_products,
                                      tile_keys_path, tile_path, write_tile_plan)
 from pipeline.scene import Scene
 from pipeline.store import RunStore
-from tiling import (GroundFrame, ProductFrame, TileGrid, align_grid, assign_views_to_tiles,
-                    ground_bounds, plan_tile_grid)
+from tiling import (GroundFrame, TileGrid, align_grid, assign_views_to_tiles, ground_bounds,
+                    plan_tile_grid)
 from tiling.raster import RasterGrid
 
 log = logging.getLogger(__name__)
@@ -263,24 +261,24 @@ def median_gsd_m(store: RunStore, scene: Scene, views) -> float | None:
     return float(np.median(gsds)) if gsds else None
 
 
-def raster_cell_m(ctx: RunContext, store: RunStore, scene: Scene, views) -> float:
-    """The DSM cell: ``dsm.cell_m``, else ``dsm.gsd_multiple`` x the median ground sample
-    distance of ``views``, rounded to two significant digits."""
+def raster_cell_m(ctx: RunContext, gsd_m: float | None) -> float:
+    """The DSM cell: ``dsm.cell_m``, else ``dsm.gsd_multiple`` x the views' median ground
+    sample distance ``gsd_m``, rounded to two significant digits."""
     dsm = ctx.config.dsm
     if dsm.cell_m is not None:
         return float(dsm.cell_m)
-    gsd = median_gsd_m(store, scene, views)
-    if gsd is None:
+    if gsd_m is None:
         raise ValueError("dsm: no view has a depth to take the ground sample distance from; "
                          "set dsm.cell_m")
-    return float(f"{dsm.gsd_multiple * gsd:.2g}")
+    return float(f"{dsm.gsd_multiple * gsd_m:.2g}")
 
 
 def make_tile_plan(ctx: RunContext, store: RunStore) -> TilePlan:
     """Grid and view-to-tile assignment from the bounds of the views the filter stage holds.
 
     With the DSM on, the tile edges lie on the edges of the raster's cells (``align_grid``) and
-    the plan holds the raster: the cells covering the views' bounds, in product coordinates.
+    the plan holds the raster (the cells covering the views' bounds, in product coordinates)
+    and the views' median ground sample distance.
     """
     views = store.done_keys("filter")
     bounds = np.stack([store.read("ground_bounds", v) for v in views]) if views \
@@ -292,11 +290,11 @@ def make_tile_plan(ctx: RunContext, store: RunStore) -> TilePlan:
     frame = GroundFrame.from_dict(ctx.ground_frame)
     # views whose filter kept no point have no bounds (NaN): they shape no tile
     grid = plan_tile_grid(frame, ctx.config.tile.tiling(), bounds[with_points], counts[with_points])
-    raster = None
+    raster = gsd = None
     if ctx.config.dsm.enabled:
-        products = ProductFrame.from_dict(ctx.product_frame)
-        cell = raster_cell_m(ctx, store, worker_scene(ctx), [v for v, w in zip(views, with_points)
-                                                             if w])
+        products = ctx.products
+        gsd = median_gsd_m(store, worker_scene(ctx), [v for v, w in zip(views, with_points) if w])
+        cell = raster_cell_m(ctx, gsd)
         grid = align_grid(grid, cell, products.offset[:2])
         kept = bounds[with_points]
         union = np.concatenate([kept[:, :2].min(axis=0), kept[:, 2:].max(axis=0)])
@@ -312,7 +310,7 @@ def make_tile_plan(ctx: RunContext, store: RunStore) -> TilePlan:
         if len(members):
             tiles.append(TileEntry(t, grid.tile_id(t), tuple(int(views[i]) for i in members),
                                    int(counts[members].sum())))
-    return TilePlan(grid, tuple(tiles), tuple(views), int(counts.sum()), raster)
+    return TilePlan(grid, tuple(tiles), tuple(views), int(counts.sum()), raster, gsd)
 
 
 def tile_task(ctx: RunContext, *after) -> TaskReport:
@@ -386,7 +384,7 @@ def _ply_cloud(ctx: RunContext, cloud: TileCloud):
     attributes = ({"c_geo": cloud.c_geo, "num_consistent": cloud.num_consistent}
                   if ctx.config.fuse.confidences else {})
     attributes["view"] = cloud.view
-    offset = ProductFrame.from_dict(ctx.product_frame).world_offset
+    offset = ctx.products.world_offset
     return PlyCloud(points=cloud.points + offset, colors=cloud.colors, normals=cloud.normals,
                     attributes=attributes)
 
@@ -404,9 +402,7 @@ def fuse_task(ctx: RunContext, tile: int, tile_id: str, views: tuple[int, ...], 
         cloud = _tile_cloud(ctx, store, worker_scene(ctx), TileGrid.from_dict(grid), tile, views)
         path = tile_path(ctx.out, tile_id)
         path.parent.mkdir(exist_ok=True)
-        buffer = io.BytesIO()          # np.save to a file hides ENOSPC in a short write
-        np.save(buffer, cloud.keys)
-        write_bytes_atomic(tile_keys_path(ctx.out, tile_id), buffer.getvalue())
+        write_arrays_atomic(tile_keys_path(ctx.out, tile_id), cloud.keys)
         write_ply(path, _ply_cloud(ctx, cloud))
         store.mark_done("fuse", tile_id, {"num_points": len(cloud), "num_views": len(views)})
     except Exception as exc:
@@ -443,16 +439,15 @@ def merge_task(ctx: RunContext, tile_ids: tuple[str, ...], *after) -> TaskReport
             fuse = ctx.config.fuse
             write_ply(paths["ply"], _ply_cloud(ctx, TileCloud.empty(fuse.colors, fuse.normals)))
             total = 0
-        products = ProductFrame.from_dict(ctx.product_frame)
+        products = ctx.products
         for fmt, path in paths.items():
             if fmt != "ply":
-                frame = {k: v for k, v in products.to_dict().items() if k != "crs_wkt"}
                 ply_to_las(paths["ply"], path, to_product=products.from_file,
-                           crs_wkt=products.crs_wkt, frame_json=json.dumps(frame))
+                           crs_wkt=products.crs_wkt, frame_json=products.frame_json())
         if "ply" not in merge.formats:
             paths["ply"].unlink()
         for fmt in {"laz", "las"} - set(merge.formats):     # of an earlier config
-            paths["ply"].with_suffix(f".{fmt}").unlink(missing_ok=True)
+            merge.path(ctx.out, fmt).unlink(missing_ok=True)
         store.mark_done("merge", "run", {"num_points": total, "num_tiles": len(tile_ids),
                                          "files": {f: str(paths[f]) for f in merge.formats}})
     except Exception as exc:

@@ -8,6 +8,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from pipeline.config import RunConfig
+from tiling.product_frame import ProductFrame
 
 TASK_LOG_FILE = "tasks.jsonl"
 """``OUT/tasks.jsonl``: one ``TaskReport`` per line as JSON (its fields plus
@@ -34,6 +35,11 @@ class RunContext:
     ground_frame: dict
     product_frame: dict
     config: RunConfig
+
+    @property
+    def products(self) -> ProductFrame:
+        """``product_frame`` as the ``tiling.ProductFrame`` it describes."""
+        return ProductFrame.from_dict(self.product_frame)
 
 
 @dataclass(frozen=True)

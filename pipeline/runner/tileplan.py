@@ -25,6 +25,7 @@ RASTER_DIR = "rasters"
 DSM_FILE, DSM_PREVIEW, DSM_FILLED = "dsm.tif", "dsm_hillshade.png", "dsm_filled.npy"
 ORTHO_FILE, ORTHO_PREVIEW, COVERAGE = "ortho.tif", "ortho.png", "coverage.npy"
 ORTHO_GAINS = "ortho_gains.npy"
+REPORT_FILE = "report.html"
 
 
 def raster_products(out: str | Path, stage: str) -> list[Path]:
@@ -61,13 +62,16 @@ class TilePlan:
     views: tuple[int, ...]
     num_points: int
     raster: RasterGrid | None = None
+    gsd_m: float | None = None
+    """The views' median ground sample distance (with the raster; what its cell was made of)."""
 
     def to_dict(self) -> dict:
         return {"format": FORMAT, "grid": None if self.grid is None else self.grid.to_dict(),
                 "views": list(self.views), "num_points": self.num_points,
                 "tiles": [{"index": t.index, "id": t.id, "views": list(t.views),
                            "view_points": t.view_points} for t in self.tiles],
-                "raster": None if self.raster is None else self.raster.to_dict()}
+                "raster": None if self.raster is None else self.raster.to_dict(),
+                "gsd_m": self.gsd_m}
 
     @classmethod
     def from_dict(cls, data: dict) -> "TilePlan":
@@ -78,7 +82,7 @@ class TilePlan:
                                 int(t["view_points"])) for t in data["tiles"])
         raster = None if data.get("raster") is None else RasterGrid.from_dict(data["raster"])
         return cls(grid, tiles, tuple(int(v) for v in data["views"]), int(data["num_points"]),
-                   raster)
+                   raster, data.get("gsd_m"))
 
 
 def tile_plan_path(out: str | os.PathLike) -> Path:

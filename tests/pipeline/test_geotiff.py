@@ -12,7 +12,8 @@ from rasterio.enums import ColorInterp
 from rasterio.transform import Affine
 
 from pipeline.io import geotiff
-from pipeline.io.geotiff import is_valid_cog, read_raster, write_cog, write_png
+from pipeline.image_io import write_png
+from pipeline.io.geotiff import is_valid_cog, read_raster, write_cog
 from tiling.raster import RasterGrid
 
 UTM_GRID = RasterGrid(0.1, 5_000_001, 50_000_091, width=300, height=200)  # x ~ 5e5, y ~ 5e6
