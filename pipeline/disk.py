@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import errno
 import os
+import re
 import shutil
 from pathlib import Path
 
@@ -65,9 +66,28 @@ def _gb(n: float) -> str:
     return f"{n / 1e9:.1f} GB" if n >= 5e7 else f"{n / 1e6:.1f} MB"
 
 
+_URL = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]*://")
+
+
+def refuse_url(path: str | os.PathLike, what: str = "OUT") -> None:
+    """``RunFolderError`` when ``path`` is written as a URL (``s3://bucket/run``, ``file:///x``):
+    run folders are local paths, and a URL read as one would become the local folder
+    ``./s3:/bucket/run``."""
+    text = os.fspath(path)
+    match = _URL.match(text)
+    if match:
+        scheme = match.group(0)[:-3]
+        hint = (f"give the path itself ({text[len(match.group(0)):] or '/'})" if
+                scheme.lower() == "file" else "run folders must be local paths (or a shared "
+                "file system mounted on every worker); object storage is not supported yet")
+        raise RunFolderError(f"{what} {text}: a {scheme}:// URL, not a folder; {hint}")
+
+
 def check_run_folder(out: str | os.PathLike) -> None:
-    """``RunFolderError`` (one line) unless ``out`` can be a run folder: an existing folder or a path
-    that can be created, on a writable file system. Creates nothing."""
+    """``RunFolderError`` (one line) unless ``out`` can be a run folder: a local path (not a URL),
+    an existing folder or a path that can be created, on a writable file system. Creates
+    nothing."""
+    refuse_url(out)
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise RunFolderError(f"OUT {out} is a file; expected a run folder (a new path, or the "

@@ -3,23 +3,29 @@ report) on Dask.
 
 Exit status: 0 when every stage finished; 3 when the run is incomplete (some views or tiles
 failed: ``d2hc status OUT`` lists them; rerunning retries them); 2 for a usage or config error
-(including a run folder made with other inputs, see ``--restart-from``); 1 for a crash.
+(including a run folder made with other inputs, see ``--restart-from``); 1 for a crash or a
+lost scheduler; 130 after Ctrl-C and 143 after SIGTERM (``OUT/run.json`` says stopped; the same
+command continues the run).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
+import signal
 import sys
 
 from pipeline.runner.driver import EXIT_INCOMPLETE, RunSummary, run_pipeline
+from pipeline.runner.execute import Terminated
 from pipeline.store import STAGE_NAMES
 
 log = logging.getLogger("d2hc.run")
 
 EPILOG = (f"exit status: 0 complete; {EXIT_INCOMPLETE} incomplete (failed views or tiles are "
           "listed by `d2hc status OUT`; run again to retry them); 2 usage or config error; "
-          "1 crash. Rerunning on an existing OUT continues where it stopped.")
+          "1 crash or lost scheduler; 130 Ctrl-C, 143 SIGTERM. Rerunning on an existing OUT "
+          "continues where it stopped.")
 
 
 def parse_adapt(text: str) -> tuple[int, int]:
@@ -91,15 +97,44 @@ def format_summary(summary: RunSummary) -> str:
 def run(args: argparse.Namespace) -> int:
     from pipeline.config import load_run_config
 
+    if args.scheduler is not None and args.scheduler != "synchronous":
+        flags = [flag for flag, value in (("--workers", args.workers),
+                                          ("--threads-per-worker", args.threads_per_worker))
+                 if value is not None]
+        if flags:
+            raise ValueError(f"{' and '.join(flags)} size the LocalCluster that d2hc starts; with "
+                             f"--scheduler {args.scheduler} the tasks run on that cluster's "
+                             "workers (start or scale them there)")
+
     config = load_run_config(args.config, list(args.set or []) + cluster_overrides(args))
     try:
-        summary = run_pipeline(args.scene, args.out, config, restart_from=args.restart_from,
-                               progress=not args.no_progress and sys.stderr.isatty())
+        with stop_on_sigterm():
+            summary = run_pipeline(args.scene, args.out, config, restart_from=args.restart_from,
+                                   progress=not args.no_progress and sys.stderr.isatty())
+    except Terminated as exc:
+        print(f"d2hc run: stopped: {exc}; run the same command again to continue",
+              file=sys.stderr)
+        return 128 + exc.signum
     except KeyboardInterrupt:
         print("d2hc run: interrupted; run the same command again to continue", file=sys.stderr)
         return 130
     print(format_summary(summary))
     return summary.exit_status
+
+
+@contextlib.contextmanager
+def stop_on_sigterm():
+    """SIGTERM raises ``Terminated`` in the driver, which then stops as on Ctrl-C (cluster
+    closed, ``OUT/run.json`` stopped); a second SIGTERM while it closes ends it at once."""
+    def handler(signum, frame):
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        raise Terminated(signum)
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def register(subparsers) -> None:

@@ -184,11 +184,39 @@ def open_client(cluster: ClusterSection, torch_threads: int) -> Iterator[object 
     with LocalCluster(n_workers=start, threads_per_worker=sizing.threads_per_worker,
                       processes=True, memory_limit=cluster.memory_limit, host=cluster.host,
                       dashboard_address=dashboard_address(cluster), **extra) as local:
-        if cluster.adapt_min is not None:
-            local.adapt(minimum=cluster.adapt_min, maximum=cluster.adapt_max)
-        with Client(local) as client:
-            client.register_plugin(WorkerSetup(sizing.torch_threads))
-            yield client
+        adaptive = None
+        try:
+            if cluster.adapt_min is not None:
+                adaptive = local.adapt(minimum=cluster.adapt_min, maximum=cluster.adapt_max)
+            with Client(local) as client:
+                client.register_plugin(WorkerSetup(sizing.torch_threads))
+                yield client
+        finally:
+            if adaptive is not None:   # or it would start workers again as these close
+                adaptive.stop()
+            close_local_workers(local)
+
+
+WORKER_EXIT_S = 20.0
+"""How long a LocalCluster worker process may take to exit when the run ends. Dask's nanny
+kills it after 4 s with a warning, but a process that has loaded and compiled the network needs
+about 2 s on an idle CPU just to tear its interpreter down (torch, dynamo, inductor)."""
+
+
+def close_local_workers(local, timeout_s: float = WORKER_EXIT_S) -> None:
+    """Close every worker (nanny) of the LocalCluster ``local``, giving each process
+    ``timeout_s`` to exit before its nanny kills it."""
+    import asyncio
+
+    if local.status.name in ("closing", "closed"):
+        return
+
+    async def close_all():
+        await asyncio.gather(*(nanny.close(timeout=timeout_s, reason="d2hc run finished")
+                               for nanny in list(local.workers.values())),
+                             return_exceptions=True)
+
+    local.sync(close_all)
 
 
 def describe_client(client) -> str:

@@ -26,6 +26,7 @@ import contextlib
 import json
 import logging
 import os
+import shutil
 import socket
 import time
 from collections.abc import Sequence
@@ -38,12 +39,14 @@ from configs.loader import to_dict
 from pipeline.config import STAGE_SECTIONS, RunConfig, config_yaml, crs_wkt, stage_config
 from pipeline.fingerprint import config_fingerprint, file_fingerprint, scene_fingerprint
 from pipeline.disk import (RunFolderError, check_run_folder, disk_error_message, folder_bytes,
-                           is_disk_error, run_bytes_estimate, warn_if_short_of_space)
+                           is_disk_error, refuse_url, run_bytes_estimate, warn_if_short_of_space)
+from pipeline.georef import check_scene_in_crs
 from pipeline.io.atomic import write_text_atomic
 from pipeline.runner import cluster as clusters
 from pipeline.runner import plan as planning
 from pipeline.runner import raster_stages
-from pipeline.runner.execute import DependencyFailed, Outcome, Progress, run_in_process, run_on_dask
+from pipeline.runner.execute import (DependencyFailed, Outcome, Progress, SchedulerLost,
+                                     run_in_process, run_on_dask)
 from pipeline.runner.tasks import TASK_LOG_FILE, RunContext, TaskReport
 from pipeline.runner.tileplan import (DSM_FILE, GAINS_KEY, MOSAIC_KEY, ORTHO_FILE, ORTHO_GAINS,
                                      RASTER_DIR, REPORT_FILE, raster_products, read_tile_plan,
@@ -191,8 +194,12 @@ def prepare_run(scene_path: str | os.PathLike, out: str | os.PathLike, config: R
     from pipeline.readers import read_scene
 
     config = replace(config, model=resolve_estimator(config.model))
+    refuse_url(out)
     out, scene_path = Path(out).resolve(), Path(scene_path).resolve()
     check_run_folder(out)
+    if out == scene_path:
+        raise RunFolderError(f"OUT {out} is the scene folder; expected a run folder of its own "
+                             "(the run's store, tiles and products would mix with the inputs)")
     state = read_run_state(out) if out.exists() else None
     if driver_alive(state):
         raise ValueError(f"{out} is in use by another d2hc run (pid {state['pid']}, started "
@@ -200,11 +207,20 @@ def prepare_run(scene_path: str | os.PathLike, out: str | os.PathLike, config: R
     if restart_from is not None and restart_from not in STAGE_NAMES:
         raise ValueError(f"--restart-from {restart_from!r}: stages are {', '.join(STAGE_NAMES)}")
     work_dir = out / WORK_DIR
-    scene = read_scene(scene_path, work_dir=work_dir, max_size=config.scene.max_size_px,
-                       multiple=config.scene.size_multiple)
-    if len(scene) == 0:
-        raise ValueError(f"scene {scene_path} has no views")
-    height, width = scene_size(scene)
+    created = not out.exists()
+    try:   # a scene refused here leaves no folder behind (undistorting may have made one)
+        scene = read_scene(scene_path, work_dir=work_dir, max_size=config.scene.max_size_px,
+                           multiple=config.scene.size_multiple)
+        if len(scene) == 0:
+            raise ValueError(f"scene {scene_path} has no views")
+        height, width = scene_size(scene)
+        if config.scene.crs is not None:
+            check_scene_in_crs(scene.to_file_coordinates(
+                np.stack([v.center_world for v in scene.views])), config.scene.crs)
+    except BaseException:
+        if created:
+            shutil.rmtree(out, ignore_errors=True)
+        raise
     warn_if_short_of_space(out, run_bytes_estimate(len(scene), height, width) - folder_bytes(out),
                            log)
     checkpoint = checkpoint_fingerprint(config)
@@ -531,15 +547,30 @@ def _run_pipeline(scene_path, out, config, restart_from, client, progress, clock
             _view_phase(phases)
             _tile_phases(phases)
             _raster_phases(phases)
+            # the report describes the finished run: its outcome is recorded before the page
+            # is written (and again after, should the report itself fail)
+            _record_outcome(state, summarize(run, phases, time.perf_counter() - clock,
+                                             scheduler), before_report=True)
+            _write_run_state(out, state)
             _report_phase(phases)
         summary = summarize(run, phases, time.perf_counter() - clock, scheduler)
-        state.update({"state": "complete" if summary.complete else "incomplete",
-                      "finished_unix": time.time(),
-                      "stage_wall_s": {s.stage: round(s.wall_s, 3) for s in summary.stages}})
+        _record_outcome(state, summary, before_report=False)
         return summary
     except BaseException as exc:
-        state.update({"state": "failed", "finished_unix": time.time(),
+        stopped = isinstance(exc, (KeyboardInterrupt, SchedulerLost))   # resumable, not a fault
+        state.update({"state": "stopped" if stopped else "failed", "finished_unix": time.time(),
                       "error": f"{type(exc).__name__}: {exc}"})
         raise
     finally:
         _write_run_state(out, state)
+
+
+def _record_outcome(state: dict, summary: RunSummary, before_report: bool) -> None:
+    """``state`` (``OUT/run.json``) says how the run ended: complete when every stage is done
+    (before the report: every stage but the report, which is being written), else
+    incomplete."""
+    stages = [s for s in summary.stages if not (before_report and s.stage == "report")]
+    complete = all(s.total is not None and s.done == s.total for s in stages)
+    state.update({"state": "complete" if complete else "incomplete",
+                  "finished_unix": time.time(),
+                  "stage_wall_s": {s.stage: round(s.wall_s, 3) for s in summary.stages}})

@@ -30,6 +30,17 @@ class SchedulerLost(RuntimeError):
     exit_status = 1
 
 
+class Terminated(KeyboardInterrupt):
+    """The driver got SIGTERM (a batch scheduler's or a user's ``kill``): the run stops as on
+    Ctrl-C, closing its cluster and leaving ``OUT/run.json`` stopped and resumable."""
+
+    def __init__(self, signum: int):
+        import signal
+
+        self.signum = signum
+        super().__init__(f"terminated by {signal.Signals(signum).name}")
+
+
 @dataclass(frozen=True)
 class Outcome:
     """What became of one task; ``finished`` is the driver's clock (epoch seconds)."""

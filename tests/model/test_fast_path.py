@@ -162,9 +162,10 @@ def test_planes_form_of_the_view_gate_equals_its_modules():
     assert torch.allclose(compiled(sq), gate(sq), atol=1e-5)
 
 
+@pytest.mark.slow   # compiling forward and backward: 5.5 min on a cold cache, 2 AVX2 cores
 def test_compiled_training_forward_gives_the_eager_logits_and_gradients():
-    """``SweepEngine.logits`` compiled (what ``d2hc train --set compile=true`` runs) against the
-    eager training forward, in float32: same logits, same gradients."""
+    """``SweepEngine.logits`` compiled (what ``d2hc train --set compile=true`` runs, opt-in)
+    against the eager training forward, in float32: same logits, same gradients."""
     torch.manual_seed(0)
     eager_net = load_model(DEFAULT_WEIGHTS)[0].train()
     compiled_net = load_model(DEFAULT_WEIGHTS)[0].train()

@@ -176,7 +176,7 @@ def test_a_scheduler_that_dies_mid_run_stops_it_resumably(run_scene, tmp_path):
     assert "run the same command again" in last
     assert not (out / "failures" / "infer").exists() or not any((out / "failures").rglob("*.json"))
     state = json.loads((out / "run.json").read_text())
-    assert state["state"] == "failed" and "SchedulerLost" in state["error"]
+    assert state["state"] == "stopped" and "SchedulerLost" in state["error"]
 
     kept = {p.name: p.read_bytes() for p in done.glob("*.json")}
     assert 2 <= len(kept) < 8

@@ -45,7 +45,7 @@ def test_prob_radius_and_refinements_reach_the_depth_maps(run_scene, tmp_path):
     scene = read_scene(run_scene[0])
     base = ModelSection(checkpoint=str(weights), depth=DepthSampling(16, "inverse_depth"),
                         num_source_views=2, device="cpu", torch_threads=1, prob_radius=0,
-                        refinement="none")
+                        refinement="none", compile=False)   # eager: one graph, no compiles
     depth0, prob0 = inference.DepthInferencer(base).infer(scene, 3)
     wide = dataclasses.replace(base, prob_radius=1)
     depth1, prob1 = inference.DepthInferencer(wide).infer(scene, 3)
@@ -55,8 +55,8 @@ def test_prob_radius_and_refinements_reach_the_depth_maps(run_scene, tmp_path):
     depth3, prob3 = inference.DepthInferencer(vertex).infer(scene, 3)
     assert np.array_equal(depth0, depth1)
     assert (prob1 >= prob0 - 1e-6).all() and (prob1 > prob0 + 1e-3).mean() > 0.5
-    # the refinement leaves the probability as it is (to rounding: each is its own compiled graph)
-    assert np.allclose(prob1, prob2, rtol=0, atol=1e-6) and np.allclose(prob1, prob3, rtol=0, atol=1e-6)
+    # the refinement leaves the probability as it is
+    assert np.array_equal(prob1, prob2) and np.array_equal(prob1, prob3)
     assert not np.array_equal(depth2, depth0) and not np.array_equal(depth3, depth0)
     assert not np.array_equal(depth3, depth2)
     # the local mean lies within one hypothesis step of the winner, the vertex within half

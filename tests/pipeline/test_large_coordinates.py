@@ -18,7 +18,11 @@ from pipeline.runner import run_pipeline
 from run_helpers import run_config, store_arrays
 
 SHIFT = np.array([500_000.0, 5_000_000.0, 300.0])
-SETTINGS = ("cluster.scheduler_address=synchronous", "scene.crs=EPSG:32632", "dsm.cell_m=2.5")
+SETTINGS = ("cluster.scheduler_address=synchronous", "dsm.cell_m=2.5")
+# The shifted scene is in UTM zone 32N; the one at the origin in a transverse Mercator whose
+# false origin is there (EPSG:32632 is refused for it: (0, 0) is outside the zone).
+FAR_CRS = "scene.crs=EPSG:32632"
+NEAR_CRS = "scene.crs=+proj=tmerc +lat_0=0 +lon_0=9 +k=0.9996 +x_0=0 +y_0=0 +ellps=WGS84 +units=m"
 
 
 def shifted_copy(scene, out):
@@ -39,8 +43,8 @@ def runs(run_scene, tmp_path_factory):
     root = tmp_path_factory.mktemp("large")
     scene = shifted_copy(run_scene[0], root / "shifted_scene")
     near, far = root / "near", root / "far"
-    for src, out in ((run_scene[0], near), (scene, far)):
-        assert run_pipeline(src, out, run_config(*SETTINGS)).complete
+    for src, out, crs in ((run_scene[0], near, NEAR_CRS), (scene, far, FAR_CRS)):
+        assert run_pipeline(src, out, run_config(*SETTINGS, crs)).complete
     return near, far, scene
 
 
@@ -65,8 +69,10 @@ def test_cloud_and_laz_keep_millimetres(runs):
     if len(near) == len(far):
         assert np.abs(far.points - SHIFT - near.points).max() < 1e-3
     las = read_las(runs[1] / "merged.laz")
-    np.testing.assert_allclose(las["points"], far.points, rtol=0, atol=0.0006)
-    assert np.median(las["points"], axis=0) == pytest.approx(np.median(far.points, axis=0))
+    # LAS stores 1 mm steps: each coordinate within half a step, and so is each median
+    np.testing.assert_allclose(las["points"], far.points, rtol=0, atol=0.0005 + 1e-9)
+    np.testing.assert_allclose(np.median(las["points"], axis=0), np.median(far.points, axis=0),
+                               rtol=0, atol=0.0005 + 1e-9)
     import pyproj
     assert pyproj.CRS.from_wkt(las["crs_wkt"]).to_epsg() == 32632
 

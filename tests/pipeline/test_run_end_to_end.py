@@ -95,7 +95,8 @@ def test_network_estimator_end_to_end(run_scene, tmp_path, capsys):
     save_checkpoint(checkpoint, DHRMVSNet(ModelConfig()))
     out = tmp_path / "out"
     status = main(["run", str(run_scene[0]), str(out), *run_args(
-        "model.estimator=network", f"model.checkpoint={checkpoint}", "model.depth.num_depths=8")])
+        "model.estimator=network", f"model.checkpoint={checkpoint}", "model.depth.num_depths=8",
+        "model.compile=false")])   # the compiled step: tests/model/test_fast_path.py
     text = capsys.readouterr().out
     assert status == 0, text
     store = RunStore.open(out)

@@ -5,6 +5,7 @@ an untiled one; the dsm stage resumes and restarts like the others."""
 from __future__ import annotations
 
 import json
+import re
 import shutil
 
 import numpy as np
@@ -54,6 +55,18 @@ def test_a_run_ends_in_laz_dsm_ortho_and_report(reference_run, run_scene):
     assert ortho_grid == grid and rgba.shape == (4, grid.height, grid.width)
     assert np.isfinite(dsm).mean() > 0.5 and (rgba[3] == 255).mean() > 0.5
     assert all(s.done == s.total for s in summary.stages), summary.stages
+
+
+def test_the_report_a_run_leaves_describes_the_finished_run(reference_run):
+    """The report stage writes the page before the driver returns: it still says complete, with
+    the finish time and the whole elapsed time (not "running", "-" and "so far")."""
+    out, summary = reference_run
+    page = (out / "report.html").read_text()
+    cells = dict(re.findall(r"<tr><td>([^<]+)</td><td>([^<]*)</td></tr>", page))
+    assert cells["state"] == "complete", cells
+    assert cells["finished"] != "-" and "so far" not in cells["elapsed"], cells
+    state = json.loads((out / "run.json").read_text())
+    assert state["state"] == "complete" and state["finished_unix"] >= state["started_unix"]
 
 
 def test_the_dsm_of_true_depth_matches_the_survey_truth(run_scene, tmp_path, capsys):
