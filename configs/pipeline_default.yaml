@@ -5,8 +5,10 @@
 # --restart-from.
 
 scene:
-  # Longest image side the network sees (resize, then crop); null = the files' size.
-  max_size_px: null
+  # Longest image side the network sees, px (resize, never up, then crop); auto = the files'
+  # size up to 768 px (the size the network is trained for; 4000x3000 photos are read at
+  # 768x576, and the run's log says so); null = the files' size, however large.
+  max_size_px: auto
   # Width and height are cropped to multiples of this (the network needs 4).
   size_multiple: 4
   # The CRS the scene's coordinates are in ("EPSG:32632" or WKT; projected, metres, Z up):

@@ -18,7 +18,8 @@ import sys
 import traceback
 
 # Subcommand modules under pipeline.commands, in the order ``d2hc --help`` lists them.
-COMMANDS = ("info", "convert", "synth", "depth", "eval", "train", "run", "status", "report")
+COMMANDS = ("info", "sfm", "convert", "synth", "depth", "eval", "train", "run", "status",
+            "report")
 
 EXIT_CRASH, EXIT_USAGE = 1, 2
 # OSErrors that a user fixes in the paths or files they gave

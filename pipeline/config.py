@@ -42,8 +42,10 @@ from tiling.ground import UpMethod
 class SceneSection:
     """How the scene is read."""
 
-    max_size_px: int | None = None
-    """Longest image side the network sees (images are resized and cropped); None = file size."""
+    max_size_px: int | Literal["auto"] | None = "auto"
+    """Longest image side the network sees, px (images are resized, never up, then cropped);
+    "auto" = the file's size up to 768 px (``pipeline.sizing.AUTO_MAX_SIZE_PX``, the size the
+    network is trained for; the run logs what it chose); None = the file's size."""
     size_multiple: int = 4
     """Width and height are cropped to multiples of this (the network needs 4)."""
     crs: str | None = None
@@ -53,6 +55,16 @@ class SceneSection:
     ground frame from the cameras, and the products' metadata says "local"."""
 
     def __post_init__(self) -> None:
+        if isinstance(self.size_multiple, bool) or not (isinstance(self.size_multiple, int)
+                                                        and self.size_multiple >= 1):
+            raise ValueError(f"scene.size_multiple must be an integer >= 1, got "
+                             f"{self.size_multiple!r}")
+        size = self.max_size_px
+        if not (size is None or size == "auto" or (isinstance(size, int)
+                                                   and not isinstance(size, bool)
+                                                   and size >= self.size_multiple)):
+            raise ValueError(f"scene.max_size_px: expected 'auto', null or an integer >= "
+                             f"scene.size_multiple ({self.size_multiple}), got {size!r}")
         if self.crs is not None:
             crs_wkt(self.crs)   # validates
 

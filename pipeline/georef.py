@@ -49,3 +49,127 @@ def check_scene_in_crs(centers_file: np.ndarray, crs: str, where: str = "scene.c
             f"{len(inside)} camera centres ({span}) map to longitude {lon.min():.2f}..{lon.max():.2f}"
             f", latitude {lat.min():.2f}..{lat.max():.2f}: the scene's coordinates are not in that "
             f"CRS{hint}")
+
+
+# --- georeferencing from GPS ------------------------------------------------------------------
+def utm_crs(lon_deg: float, lat_deg: float) -> str:
+    """``EPSG:326zz`` (north) or ``EPSG:327zz`` (south): the WGS 84 UTM zone holding the point,
+    6-degree zones from 180 W, with the exceptions of southern Norway (32V) and Svalbard."""
+    if not (-180.0 <= lon_deg <= 180.0 and -80.0 <= lat_deg <= 84.0):
+        raise ValueError(f"longitude {lon_deg}, latitude {lat_deg}: outside the UTM zones "
+                         "(80 S to 84 N)")
+    zone = min(int((lon_deg + 180.0) // 6.0) + 1, 60)
+    if 56.0 <= lat_deg < 64.0 and 3.0 <= lon_deg < 12.0:
+        zone = 32
+    elif 72.0 <= lat_deg <= 84.0 and 0.0 <= lon_deg < 42.0:
+        zone = 31 if lon_deg < 9.0 else 33 if lon_deg < 21.0 else 35 if lon_deg < 33.0 else 37
+    return f"EPSG:{(32700 if lat_deg < 0 else 32600) + zone}"
+
+
+def lonlat_to_crs(lon_deg: np.ndarray, lat_deg: np.ndarray, alt_m: np.ndarray,
+                  crs: str) -> np.ndarray:
+    """(N, 3) float64 X (east), Y (north) in ``crs`` and Z = the altitude as given."""
+    import pyproj
+
+    to_crs = pyproj.Transformer.from_crs("EPSG:4326", crs, always_xy=True)
+    x, y = to_crs.transform(np.asarray(lon_deg, np.float64), np.asarray(lat_deg, np.float64))
+    return np.stack([np.asarray(x), np.asarray(y), np.asarray(alt_m, np.float64)], axis=-1)
+
+
+def kilometre_offset(points: np.ndarray) -> np.ndarray:
+    """(3,) whole kilometres at or below the points' smallest X and Y (Z 0): what a model in
+    UTM metres keeps out of its float coordinates."""
+    low = np.floor(np.asarray(points, np.float64)[:, :2].min(axis=0) / 1000.0) * 1000.0
+    return np.array([low[0], low[1], 0.0])
+
+
+def position_residuals(estimated: np.ndarray, measured: np.ndarray) -> dict[str, float]:
+    """Camera centres (N, 3) against GPS positions (N, 3), metres: horizontal RMS, CE90 (90th
+    percentile of the horizontal distance), LE90 (90th percentile of the vertical distance),
+    and the largest horizontal distance, as aerial survey reports give them."""
+    d = np.asarray(estimated, np.float64) - np.asarray(measured, np.float64)
+    horizontal, vertical = np.hypot(d[:, 0], d[:, 1]), np.abs(d[:, 2])
+    return {"num": int(len(d)), "rms_horizontal_m": float(np.sqrt(np.mean(horizontal ** 2))),
+            "rms_vertical_m": float(np.sqrt(np.mean(vertical ** 2))),
+            "ce90_m": float(np.percentile(horizontal, 90)),
+            "le90_m": float(np.percentile(vertical, 90)),
+            "max_horizontal_m": float(horizontal.max())}
+
+
+def rotation_to_z(up: np.ndarray) -> np.ndarray:
+    """(3, 3) proper rotation taking the unit vector ``up`` to +Z (the shortest such turn)."""
+    up = np.asarray(up, np.float64) / np.linalg.norm(up)
+    z = np.array([0.0, 0.0, 1.0])
+    axis, cos = np.cross(up, z), float(up @ z)
+    sin = float(np.linalg.norm(axis))
+    if sin < 1e-12:
+        return np.eye(3) if cos > 0 else np.diag([1.0, -1.0, -1.0])
+    k = axis / sin
+    cross = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + sin * cross + (1 - cos) * cross @ cross
+
+
+def _fit_plane_similarity(model_xy: np.ndarray, gps_xy: np.ndarray) -> complex:
+    """Least squares ``gps - mean = a (model - mean)`` in complex form: a = scale e^(i angle)."""
+    m = model_xy[:, 0] + 1j * model_xy[:, 1]
+    g = gps_xy[:, 0] + 1j * gps_xy[:, 1]
+    m0, g0 = m - m.mean(), g - g.mean()
+    return complex(np.vdot(m0, g0) / max(np.vdot(m0, m0).real, 1e-300))
+
+
+def fit_ground_similarity(centres_model: np.ndarray, up_model: np.ndarray, gps: np.ndarray,
+                          threshold_m: float, trials: int = 500, seed: int = 0
+                          ) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+    """A similarity from model coordinates to GPS coordinates for aerial photos, robust to GPS
+    altitude drift and to flight lines that leave a 3D fit's roll unconstrained.
+
+    The model's ``up`` (3,) is turned to +Z; scale, heading and horizontal shift are fitted to
+    the horizontal GPS positions by RANSAC over pairs of cameras (inliers within
+    ``threshold_m``) and least squares on the inliers; the height shift is the median of GPS
+    altitude minus scaled model height over the inliers.
+
+    Args: centres_model (N, 3), gps (N, 3) X east, Y north, Z altitude (metres), N >= 2.
+    Returns: (scale, R (3, 3), t (3,), inliers (N,) bool) with gps ~ scale R c + t.
+    """
+    c = np.asarray(centres_model, np.float64) @ rotation_to_z(up_model).T
+    g = np.asarray(gps, np.float64)
+    n = len(c)
+    if n < 2:
+        raise ValueError(f"need 2 or more cameras with GPS to georeference, got {n}")
+
+    def residuals(a: complex, inliers: np.ndarray) -> np.ndarray:
+        m = c[:, 0] + 1j * c[:, 1]
+        gg = g[:, 0] + 1j * g[:, 1]
+        b = (gg[inliers] - a * m[inliers]).mean()
+        return np.abs(gg - (a * m + b))
+
+    rng = np.random.default_rng(seed)
+    best = np.zeros(n, dtype=bool)
+    pairs = rng.integers(0, n, size=(trials, 2))
+    for i, j in pairs[pairs[:, 0] != pairs[:, 1]]:
+        dm = complex(c[j, 0] - c[i, 0], c[j, 1] - c[i, 1])
+        if abs(dm) < 1e-12:
+            continue
+        a = complex(g[j, 0] - g[i, 0], g[j, 1] - g[i, 1]) / dm
+        sample = np.zeros(n, dtype=bool)
+        sample[[i, j]] = True
+        inliers = residuals(a, sample) <= threshold_m
+        if inliers.sum() > best.sum():
+            best = inliers
+    if best.sum() < 2:
+        best = np.ones(n, dtype=bool)
+    for _ in range(3):   # refit on the inliers, then take the inliers of the refit
+        a = _fit_plane_similarity(c[best, :2], g[best, :2])
+        refit = residuals(a, best) <= threshold_m
+        if refit.sum() < 2 or np.array_equal(refit, best):
+            break
+        best = refit
+    a = _fit_plane_similarity(c[best, :2], g[best, :2])
+    scale, angle = abs(a), float(np.angle(a))
+    heading = np.array([[np.cos(angle), -np.sin(angle), 0.0],
+                        [np.sin(angle), np.cos(angle), 0.0], [0.0, 0.0, 1.0]])
+    R = heading @ rotation_to_z(up_model)
+    moved = scale * np.asarray(centres_model, np.float64) @ R.T
+    t = np.array([*(g[best, :2] - moved[best, :2]).mean(axis=0),
+                  np.median(g[best, 2] - moved[best, 2])])
+    return scale, R, t, best

@@ -105,16 +105,25 @@ def view_sampling(sampling: DepthSampling, batch: ViewBatch) -> DepthSampling:
     return resolved
 
 
+def scene_view_sampling(scene: Scene, index: int, config: ModelSection) -> DepthSampling:
+    """The depth sampling view ``index`` is inferred with: ``config.depth`` with D resolved
+    from the view and its sources' cameras when it is "auto" (``DepthSampling.for_view``);
+    ValueError for a view without a depth range."""
+    view = scene.views[index]
+    if view.depth_min is None or view.depth_max is None:
+        raise ValueError(f"view {view.name}: no depth range (cam file or sparse points needed)")
+    sources = scene.neighbor_indices(index, config.num_source_views)
+    views = [view] + [scene.views[j] for j in sources]
+    return config.depth.for_view(np.stack([v.K for v in views]),
+                                 np.stack([v.cam_from_world for v in views]),
+                                 view.depth_min, view.depth_max, view.width, view.height)
+
+
 def relative_depth_step(scene: Scene, index: int, config: ModelSection, depth: float) -> float:
     """The relative spacing (step / depth) of view ``index``'s depth hypotheses at ``depth``,
     with the D it is inferred with (``num_depths``, or what "auto" resolves to for it)."""
     view = scene.views[index]
-    if view.depth_min is None or view.depth_max is None:
-        raise ValueError(f"view {view.name}: no depth range (cam file or sparse points needed)")
-    views = [view] + [scene.views[j] for j in scene.neighbor_indices(index, config.num_source_views)]
-    sampling = config.depth.for_view(np.stack([v.K for v in views]),
-                                     np.stack([v.cam_from_world for v in views]),
-                                     view.depth_min, view.depth_max, view.width, view.height)
+    sampling = scene_view_sampling(scene, index, config)
     intervals = sampling.num_depths - 1
     if sampling.spacing == "inverse_depth":
         return depth * (1.0 / view.depth_min - 1.0 / view.depth_max) / intervals

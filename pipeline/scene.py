@@ -117,7 +117,9 @@ class Scene:
     ``layout`` names the reader that produced it ("blendedmvs", "mvsnet", "colmap").
     ``sparse_points_world`` optionally holds (P, 3) sparse points (COLMAP) for range/selection.
     ``world_offset`` (3,) float64: file coordinates = scene coordinates + this (see the module
-    docstring; zeros unless ``recentred`` moved the scene).
+    docstring; zeros unless ``recentred`` moved the scene or the files record an offset).
+    ``crs``: the CRS the file coordinates are in when the scene's files say so (a ``d2hc sfm``
+    workspace georeferenced from GPS), else None.
     """
 
     root: Path
@@ -125,6 +127,7 @@ class Scene:
     views: tuple[View, ...]
     sparse_points_world: np.ndarray | None = field(default=None, repr=False)
     world_offset: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    crs: str | None = None
 
     def __post_init__(self) -> None:
         offset = np.asarray(self.world_offset, dtype=np.float64)

@@ -9,15 +9,34 @@ Convention:
 
 The crop is centred (``origin = (Wr - Wc) // 2, (Hr - Hc) // 2``): it drops at most
 ``multiple - 1`` pixels per axis, the odd one on the right / bottom.
+
+The maximum side (``scene.max_size_px``) is a number of pixels, None (the file's size) or
+``"auto"``: at most ``AUTO_MAX_SIZE_PX``, so that multi-megapixel photos are never run through
+the network at full size unless asked for. Images are never upscaled, so ``auto`` reads an
+image of at most ``AUTO_MAX_SIZE_PX`` px exactly as None does.
 """
 
 from __future__ import annotations
 
 import math
+from collections import Counter
+from typing import Literal
 
 import numpy as np
 
 from pipeline.scene import ImageTransform, Scene, View
+
+AUTO_MAX_SIZE_PX = 768
+"""``scene.max_size_px: auto`` caps the longest side at this: BlendedMVS's image size
+(768x576), the size the network is trained for."""
+
+MaxSize = int | Literal["auto"] | None
+"""A longest side in pixels, "auto" (at most ``AUTO_MAX_SIZE_PX``) or None (the file's size)."""
+
+
+def size_cap(max_size: MaxSize) -> int | None:
+    """The longest side ``max_size`` allows, in pixels (None: no limit)."""
+    return AUTO_MAX_SIZE_PX if max_size == "auto" else max_size
 
 
 def view_from_source(transform: ImageTransform) -> np.ndarray:
@@ -37,9 +56,15 @@ def source_camera(view: View) -> tuple[np.ndarray, tuple[int, int]]:
     return np.linalg.solve(view_from_source(view.transform), view.K), view.transform.source_size
 
 
-def plan_transform(source_size: tuple[int, int], max_size: int | None = None,
+def _source_size(view: View) -> tuple[int, int]:
+    """(width, height) of ``view``'s file image."""
+    return view.transform.source_size if view.transform is not None else (view.width, view.height)
+
+
+def plan_transform(source_size: tuple[int, int], max_size: MaxSize = None,
                    multiple: int = 4) -> ImageTransform:
     """The resize (never up) to ``max(w, h) <= max_size`` and centred crop to ``multiple``."""
+    max_size = size_cap(max_size)
     if multiple < 1:
         raise ValueError(f"multiple must be >= 1, got {multiple}")
     if max_size is not None and max_size < multiple:
@@ -54,7 +79,7 @@ def plan_transform(source_size: tuple[int, int], max_size: int | None = None,
     return ImageTransform((w0, h0), (wr, hr), ((wr - wc) // 2, (hr - hc) // 2), (wc, hc))
 
 
-def fit_view(view: View, max_size: int | None = None, multiple: int = 4) -> View:
+def fit_view(view: View, max_size: MaxSize = None, multiple: int = 4) -> View:
     """``view`` re-planned from its file image: new size, K and transform (None if identity)."""
     K_source, source_size = source_camera(view)
     transform = plan_transform(source_size, max_size, multiple)
@@ -63,10 +88,44 @@ def fit_view(view: View, max_size: int | None = None, multiple: int = 4) -> View
                       transform=None if transform.is_identity else transform)
 
 
-def fit_scene(scene: Scene, max_size: int | None = None, multiple: int = 4) -> Scene:
-    """Every view resized so ``max(width, height) <= max_size`` (never upscaled, None = keep)
-    and centre-cropped to multiples of ``multiple``. Idempotent: always planned from the file."""
+def fit_scene(scene: Scene, max_size: MaxSize = None, multiple: int = 4) -> Scene:
+    """Every view resized so ``max(width, height) <= max_size`` (never upscaled, None = keep,
+    "auto" = ``AUTO_MAX_SIZE_PX``) and centre-cropped to multiples of ``multiple``.
+    Idempotent: always planned from the file."""
     return scene.with_views(fit_view(v, max_size, multiple) for v in scene.views)
+
+
+def resolve_max_size(max_size: MaxSize, scene: Scene) -> int | None:
+    """The number of pixels (or None) that ``max_size`` means for ``scene``: "auto" is
+    ``AUTO_MAX_SIZE_PX`` when some file image's longest side exceeds it, else None (every view is
+    read at its file size, as without a limit, so the run's fingerprints are those of None);
+    numbers and None as they are."""
+    if max_size != "auto":
+        return max_size
+    longest = max((max(_source_size(v)) for v in scene.views), default=0)
+    return AUTO_MAX_SIZE_PX if longest > AUTO_MAX_SIZE_PX else None
+
+
+def describe_sizing(max_size: MaxSize, scene: Scene) -> str | None:
+    """One line saying what ``scene.max_size_px: auto`` did to ``scene`` (read with it), e.g.
+    "scene.max_size_px auto: 4000x3000 photos resized to 768x576 (set scene.max_size_px to
+    choose)"; None for any other ``max_size``."""
+    if max_size != "auto":
+        return None
+    sizes = Counter((_source_size(v), (v.width, v.height)) for v in scene.views)
+    several = len(sizes) > 1
+    parts, small = [], False
+    for ((w0, h0), (w, h)), n in sorted(sizes.items(), key=lambda kv: -kv[1]):
+        count = f" ({n} view{'s' if n > 1 else ''})" if several else ""
+        if max(w0, h0) > AUTO_MAX_SIZE_PX:
+            parts.append(f"{w0}x{h0} photos{count} resized to {w}x{h}")
+        else:
+            small = True
+            cropped = f", cropped to {w}x{h}" if (w, h) != (w0, h0) else ""
+            parts.append(f"{w0}x{h0} photos{count} read at their size{cropped}")
+    cap = f"auto resizes photos over {AUTO_MAX_SIZE_PX} px; " if small else ""
+    return (f"scene.max_size_px auto: {'; '.join(parts)} ({cap}set scene.max_size_px to "
+            "choose)")
 
 
 def check_scene_sizes(scene: Scene, multiple: int = 4, max_size: int | None = None) -> None:

@@ -1,7 +1,8 @@
 """``d2hc depth SCENE --view NAME --out DIR``: one view's depth and probability maps.
 
 Writes ``NAME_depth.pfm`` and ``NAME_prob.pfm`` (float32, PFM) plus colour-mapped previews
-``NAME_depth.png`` and ``NAME_prob.png``, at the image's full resolution unless ``--max-size``.
+``NAME_depth.png`` and ``NAME_prob.png``, at the size ``scene.max_size_px`` gives (auto: the
+file's size up to 768 px) unless ``--max-size``.
 """
 
 from __future__ import annotations
@@ -75,7 +76,9 @@ def register(subparsers) -> None:
     parser.add_argument("--out", required=True, metavar="DIR", help="output folder")
     parser.add_argument("--checkpoint", metavar="C", help="weights (default: the shipped model)")
     parser.add_argument("--depths", type=int, metavar="D", help="number of depth hypotheses")
-    parser.add_argument("--max-size", type=int, metavar="PX", help="longest image side (default: full)")
+    parser.add_argument("--max-size", type=int, metavar="PX",
+                        help="longest image side (default: scene.max_size_px, auto: the file "
+                             "size up to 768 px)")
     parser.add_argument("--config", metavar="FILE", help="run config YAML (sections scene, model, ...)")
     parser.add_argument("--set", action="append", metavar="KEY=VALUE",
                         help="override a config value, e.g. model.estimator=planesweep")

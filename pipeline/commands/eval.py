@@ -1,12 +1,16 @@
 """``d2hc eval PRED.ply GT.ply``: point-cloud precision / recall / F-score and mean distances;
 ``d2hc eval --dsm OUT/dsm.tif GT.ply``: the DSM against the ground-truth cloud rasterised on its
-grid; ``--ortho OUT/ortho.tif --synth SCENE``: the orthophoto against the generator's truth.
+grid; ``--ortho OUT/ortho.tif --synth SCENE``: the orthophoto against the generator's truth;
+``d2hc eval --tiepoints OUT``: a run's depth maps against the SfM tie points of its COLMAP scene,
+beside the flat-plane oracle (no ground truth needed; ``pipeline.tiepoint_eval``).
 
 Prints one JSON object on stdout: with PRED.ply, ``fusion.metrics.cloud_metrics`` plus the
-inputs (the same keys whatever the flags), and the keys ``dsm`` and ``ortho`` for those
-evaluations. ``--plot OUT.png`` also draws precision and recall against the distance threshold
-(the Tanks and Temples curve, prediction downsampled at the smallest tau / 2). ``--write FILE``
-writes ``{"cloud": ..., "dsm": ..., "ortho": ...}`` (what was evaluated) for ``d2hc report``.
+inputs (the same keys whatever the flags), and the keys ``dsm``, ``ortho`` and ``tiepoints``
+for those evaluations; ``--tiepoints`` also prints its table on stderr. ``--plot OUT.png``
+also draws precision and recall against the distance threshold (the Tanks and Temples curve,
+prediction downsampled at the smallest tau / 2). ``--write FILE``
+writes ``{"cloud": ..., "dsm": ..., "ortho": ..., "tiepoints": ...}`` (what was evaluated) for
+``d2hc report``.
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -26,9 +31,12 @@ DEFAULT_TAU_MULTIPLES = (1.0, 2.0, 4.0)
 def register(subparsers) -> None:
     """Add the ``eval`` sub-parser."""
     parser = subparsers.add_parser(
-        "eval", help="compare a point cloud with a ground-truth cloud",
+        "eval", help="compare a point cloud with a ground-truth cloud (or a DSM, orthophoto, "
+                     "a run's depth against its tie points)",
         description="Tanks-and-Temples precision / recall / F-score at each tau and DTU-style "
-                    "accuracy / completeness mean distances; JSON on stdout.")
+                    "accuracy / completeness mean distances; the DSM and orthophoto against "
+                    "ground truth; a run's depth maps against its SfM tie points; JSON on "
+                    "stdout.")
     parser.add_argument("clouds", type=Path, nargs="*", metavar="PRED.ply GT.ply",
                         help="reconstructed and ground-truth point clouds (with --dsm, the "
                              "ground truth alone is enough)")
@@ -41,9 +49,12 @@ def register(subparsers) -> None:
                         help="also evaluate this orthophoto against the true one of --synth")
     parser.add_argument("--synth", type=Path, metavar="SCENE",
                         help="the d2hc synth scene folder the run was made of (for --ortho)")
+    parser.add_argument("--tiepoints", type=Path, metavar="OUT",
+                        help="also score the run folder OUT's depth maps against the SfM tie "
+                             "points of its COLMAP scene, beside a plane fitted to them")
     parser.add_argument("--write", type=Path, metavar="FILE.json",
-                        help="also write the results as {cloud, dsm, ortho} (e.g. OUT/eval.json, "
-                             "which d2hc report shows)")
+                        help="also write the results as {cloud, dsm, ortho, tiepoints} (what was "
+                             "evaluated; e.g. OUT/eval.json, which d2hc report shows)")
     parser.add_argument("--tau", type=float, nargs="+", metavar="T",
                         help="distance thresholds in scene units (default: 1, 2 and 4 times the "
                              "ground truth's median point spacing)")
@@ -83,8 +94,12 @@ def _inputs(args: argparse.Namespace) -> tuple[Path | None, Path | None]:
         raise ValueError(f"eval: at most two clouds (PRED.ply GT.ply), got {len(clouds)}")
     if args.ortho is not None and args.synth is None:
         raise ValueError("eval --ortho needs --synth SCENE (the generated scene of the run)")
-    if args.dsm is None and args.ortho is None and len(clouds) != 2:
-        raise ValueError("eval: give PRED.ply and GT.ply (or --dsm DSM.tif GT.ply)")
+    if args.dsm is None and args.ortho is None and args.tiepoints is None and len(clouds) != 2:
+        raise ValueError("eval: give PRED.ply and GT.ply (or --dsm DSM.tif GT.ply, or "
+                         "--tiepoints OUT)")
+    if args.tiepoints is not None and args.dsm is None and len(clouds) == 1:
+        raise ValueError(f"eval: one cloud ({clouds[0]}) beside --tiepoints; expected PRED.ply "
+                         "and GT.ply, or GT.ply with --dsm DSM.tif")
     if args.dsm is not None and not clouds:
         raise ValueError("eval --dsm needs the ground-truth cloud GT.ply")
     if len(clouds) == 2:
@@ -124,6 +139,7 @@ def run(args: argparse.Namespace) -> int:
     """Evaluate what the arguments name; prints JSON, returns 0."""
     from pipeline.io.atomic import write_text_atomic
     from pipeline.product_eval import evaluate_dsm, evaluate_ortho
+    from pipeline.tiepoint_eval import evaluate_tiepoints, tiepoint_table
 
     pred_path, gt_path = _inputs(args)
     parts = {}
@@ -135,6 +151,10 @@ def run(args: argparse.Namespace) -> int:
     if args.ortho is not None:
         log.info("evaluating the orthophoto %s against the truth of %s", args.ortho, args.synth)
         parts["ortho"] = evaluate_ortho(args.ortho, args.synth, args.dsm)
+    if args.tiepoints is not None:
+        log.info("evaluating the depth maps of %s against its scene's tie points", args.tiepoints)
+        parts["tiepoints"] = evaluate_tiepoints(args.tiepoints)
+        print(tiepoint_table(parts["tiepoints"]), file=sys.stderr)
     if args.write:
         write_text_atomic(args.write, json.dumps(parts, indent=1))
     # the cloud's keys at the top level (as before the rasters), the rasters under their names

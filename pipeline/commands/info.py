@@ -1,4 +1,6 @@
-"""``d2hc info SCENE``: what a scene folder holds, as the pipeline will read it."""
+"""``d2hc info SCENE``: what a scene folder holds, as the pipeline will read it (the run config's
+``scene`` section sizes the views), what ``scene.max_size_px: auto`` chose, and an estimate of
+one view's inference time and memory on this machine (``pipeline.view_cost``)."""
 
 from __future__ import annotations
 
@@ -61,21 +63,52 @@ def describe_distorted_model(error: DistortedModelError) -> str:
     return "\n".join(lines)
 
 
-def run(args: argparse.Namespace) -> int:
+def max_size_arg(text: str) -> int | str:
+    """argparse type of ``--max-size``: "auto" or a number of pixels."""
+    if text == "auto":
+        return text
     try:
-        scene = read_scene(args.scene, work_dir=args.work_dir, max_size=args.max_size)
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--max-size expects auto or a number of pixels, got "
+                                         f"{text!r}") from None
+
+
+def run(args: argparse.Namespace) -> int:
+    from pipeline.config import load_run_config
+    from pipeline.sizing import describe_sizing
+    from pipeline.view_cost import estimate_line
+
+    overrides = list(args.set or [])
+    if args.max_size is not None:
+        overrides.append(f"scene.max_size_px={args.max_size}")
+    config = load_run_config(args.config, overrides)
+    try:
+        scene = read_scene(args.scene, work_dir=args.work_dir, max_size=config.scene.max_size_px,
+                           multiple=config.scene.size_multiple)
     except DistortedModelError as error:
         print(describe_distorted_model(error))
         return 0
     print(describe_scene(scene))
+    sizing = describe_sizing(config.scene.max_size_px, scene)
+    if sizing:
+        print(sizing)
+    if len(scene):
+        print(estimate_line(config, scene))
     return 0
 
 
 def register(subparsers) -> None:
     parser = subparsers.add_parser("info", help="summarise a scene folder (layout, views, ranges)")
     parser.add_argument("scene", help="scene folder (BlendedMVS, MVSNet/Tanks or COLMAP layout)")
-    parser.add_argument("--max-size", type=int, default=None, metavar="PX",
-                        help="longest image side after resizing (default: file size)")
+    parser.add_argument("--max-size", type=max_size_arg, default=None, metavar="PX",
+                        help="longest image side after resizing, or auto (default: "
+                             "scene.max_size_px, auto: the file size up to 768 px)")
     parser.add_argument("--work-dir", default=None, metavar="DIR",
                         help="where to undistort a COLMAP model with lens distortion")
+    parser.add_argument("--config", metavar="FILE",
+                        help="run config YAML: its scene section sizes the views, its model and "
+                             "cluster sections the estimate")
+    parser.add_argument("--set", action="append", metavar="KEY=VALUE",
+                        help="override a config value, e.g. scene.max_size_px=null (file size)")
     parser.set_defaults(func=run)

@@ -15,7 +15,7 @@ from pathlib import Path
 from pipeline.readers.colmap import find_colmap_model, read_colmap
 from pipeline.readers.mvsnet import BLENDEDMVS, MVSNET, read_mvsnet_layout
 from pipeline.scene import Scene
-from pipeline.sizing import fit_scene
+from pipeline.sizing import MaxSize, fit_scene
 
 LAYOUTS = ("blendedmvs", "mvsnet", "colmap")
 _COLMAP_DESCRIPTION = ("colmap (sparse/ or sparse/0/ or the folder itself holding "
@@ -38,13 +38,14 @@ def detect_layout(path: str | os.PathLike) -> str:
 
 
 def read_scene(path: str | os.PathLike, work_dir: str | os.PathLike | None = None,
-               max_size: int | None = None, *, multiple: int = 4) -> Scene:
+               max_size: MaxSize = None, *, multiple: int = 4) -> Scene:
     """Read the scene in ``path`` (layout auto-detected), sized for inference.
 
     Args:
         work_dir: where a COLMAP model with distorted cameras gets its undistorted images
             (required for such a model, unused otherwise).
-        max_size: longest image side in pixels after resizing (None: keep the file size).
+        max_size: longest image side in pixels after resizing (None: keep the file size;
+            "auto": at most ``pipeline.sizing.AUTO_MAX_SIZE_PX``).
         multiple: views are centre-cropped to multiples of this (1 with max_size None reads
             every view exactly as stored).
     """

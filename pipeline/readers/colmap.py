@@ -9,7 +9,8 @@ Cameras other than PINHOLE / SIMPLE_PINHOLE are undistorted first with
 ``pycolmap.undistort_images`` into ``work_dir/undistorted`` (reused on reruns once complete);
 without a ``work_dir`` such a model is an error, never read as if undistorted.
 View names are the image names without extension, ``/`` replaced by ``_``. Neighbours and depth
-ranges come from the sparse points (``pipeline.view_selection``).
+ranges come from the sparse points (``pipeline.view_selection``). A ``d2hc sfm`` workspace's
+georeference (``d2hc_sfm.json``) sets ``Scene.crs`` and ``Scene.world_offset``.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ import numpy as np
 
 from pipeline.pycolmap_import import pycolmap
 from pipeline.scene import Scene, View
+from pipeline.sfm.workspace import read_georeference
 from pipeline.view_selection import depth_ranges_from_points, select_views
 
 log = logging.getLogger(__name__)
@@ -240,4 +242,8 @@ def read_colmap(root: str | Path, work_dir: str | Path | None = None,
                           depth_min=None if np.isnan(lo) else float(lo),
                           depth_max=None if np.isnan(hi) else float(hi),
                           neighbors=tuple(neighbors[k])))
-    return Scene(root=root, layout="colmap", views=tuple(views), sparse_points_world=points)
+    georef = read_georeference(root)   # a d2hc sfm workspace: model + offset = CRS coordinates
+    if georef is None:
+        return Scene(root=root, layout="colmap", views=tuple(views), sparse_points_world=points)
+    return Scene(root=root, layout="colmap", views=tuple(views), sparse_points_world=points,
+                 world_offset=georef.offset, crs=georef.crs)

@@ -161,3 +161,21 @@ def _colormap(name: str, n: int | None = None):
 
     cmap = colormaps[name]
     return cmap.resampled(n) if n is not None else cmap
+
+
+def camera_map(model_xy: "np.ndarray", gps_xy: "np.ndarray | None", labels: Sequence[str],
+               unit: str) -> bytes:
+    """The camera centres seen from above (X east, Y north), with the GPS positions beside
+    them and a line from each centre to its GPS position when there are GPS positions."""
+    fig = Figure(figsize=(6.0, 5.0), layout="constrained")
+    ax = fig.add_subplot()
+    ax.scatter(model_xy[:, 0], model_xy[:, 1], s=14, c="tab:blue", label="camera centre (SfM)")
+    if gps_xy is not None:
+        ax.scatter(gps_xy[:, 0], gps_xy[:, 1], s=14, marker="x", c="tab:red", label="GPS (EXIF)")
+        for (x0, y0), (x1, y1) in zip(model_xy, gps_xy):
+            ax.plot([x0, x1], [y0, y1], c="0.6", lw=0.6)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel(f"east ({unit})")
+    ax.set_ylabel(f"north ({unit})")
+    ax.legend(loc="best", fontsize=8)
+    return _png(fig)

@@ -311,6 +311,6 @@ def products(out: Path, config: dict, merge_record: dict | None) -> list[Product
         size = path.stat().st_size if path.is_file() else None
         out_list.append(Product(name, what, size, count if size is not None else None))
     if (out / EVAL_FILE).is_file():
-        out_list.append(Product(EVAL_FILE, "evaluation against ground truth",
+        out_list.append(Product(EVAL_FILE, "quality evaluation (d2hc eval)",
                                 (out / EVAL_FILE).stat().st_size))
     return out_list

@@ -2,7 +2,8 @@
 returns its HTML body; a section whose input is missing says so in one line.
 
 Order on the page (``SECTIONS``): products, orthophoto, DSM hillshade, coverage, filter, depth
-and probability previews, stages, worker utilisation, quality, failures. The header above them
+and probability previews, stages, worker utilisation, quality, structure from motion (a
+``d2hc sfm`` workspace), failures. The header above them
 is ``header``.
 """
 
@@ -32,6 +33,8 @@ IMAGE_WIDTH_PX = 1600
 """Orthophoto and hillshade previews wider than this are shown downsized (linked to the file)."""
 MAX_CONFIG_BYTES = 256 * 1024
 """A config.yaml up to this size is shown inline (collapsed); a larger one by its path."""
+MAX_TIEPOINT_VIEWS = 200
+"""The tie-point evaluation's per-view table shows at most this many views."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -334,29 +337,146 @@ def _cloud_table(cloud: dict) -> Markup:
             + (table(("metric", "value"), _scalars(rest)) if rest else Markup()))
 
 
+_TIEPOINT_ROWS = {"depth": "depth", "filtered_depth": "filtered depth",
+                  "plane": "plane fitted to the tie points (oracle)"}
+_TIEPOINT_COLUMNS = {**_TIEPOINT_ROWS, "plane": "plane (oracle)"}
+
+
+def _pct(value) -> str | None:
+    """A share as "12.3%"; None (shown "-") when it is not a number or NaN."""
+    if not isinstance(value, (int, float)) or value != value:
+        return None
+    return f"{100 * value:.1f}%"
+
+
+def _tiepoint_tables(part: dict) -> Markup:
+    """``d2hc eval --tiepoints``' result: the pooled shares per map and the oracle, the inputs,
+    and a collapsed per-view table (the first ``MAX_TIEPOINT_VIEWS`` views)."""
+    overall, per_view = part.get("overall"), part.get("per_view")
+    thresholds = part.get("thresholds")
+    if not (isinstance(overall, dict) and isinstance(thresholds, list) and thresholds):
+        return table(("metric", "value"), _scalars(part))
+    pcts = [f"{t * 100:g}" for t in thresholds]
+    rows = [(_TIEPOINT_ROWS.get(name, name), s.get("num_points"), _pct(s.get("share_with_depth")),
+             *(_pct(s.get(f"within_{p}pct")) for p in pcts), _pct(s.get(f"over_{pcts[-1]}pct")),
+             s.get("median_rel_error")) for name, s in overall.items() if isinstance(s, dict)]
+    body = table(("", "points", "with depth", *(f"within {p}%" for p in pcts),
+                  f"over {pcts[-1]}%", "median rel. error"), rows)
+    body += para("Relative depth error |d - d_tie| / d_tie at the pixels of the SfM tie points "
+                 f"(seen by {part.get('min_track_length')} or more images; no ground truth). "
+                 "The plane fitted to each view's own tie points scores what a flat field would: "
+                 "a depth map is only as good as its margin over it. The filtered depth's "
+                 '"with depth" is the share of tie points the filter kept.')
+    body += table(("metric", "value"), _scalars(
+        {k: v for k, v in part.items() if k not in ("overall", "per_view", "thresholds")}))
+    if isinstance(per_view, list) and per_view:
+        shown = [e for e in per_view[:MAX_TIEPOINT_VIEWS] if isinstance(e, dict)]
+        names = list(overall)
+        view_rows = [(e.get("name"), e.get("num_observed"),
+                      *(_pct((e.get(n) or {}).get(f"within_{pcts[-1]}pct")) for n in names),
+                      _pct((e.get("filtered_depth") or {}).get("share_with_depth")))
+                     for e in shown]
+        more = (f" (the first {len(shown)} of {len(per_view)})" if len(per_view) > len(shown)
+                else "")
+        body += details(f"Per view{more}", table(
+            ("view", "tie points", *(f"{_TIEPOINT_COLUMNS.get(n, n)} within {pcts[-1]}%"
+                                     for n in names), "kept by the filter"), view_rows))
+    return body
+
+
 def quality_section(run: RunFolder, images: Images) -> Markup:
-    """The parts of eval.json as tables: cloud (per tau and overall), DSM, orthophoto."""
+    """The parts of eval.json as tables: cloud (per tau and overall), DSM, orthophoto, and the
+    depth maps against the SfM tie points when evaluated."""
     data = read_json(run.out / EVAL_FILE)
     if data is None:
         return missing(f"No quality figures: {EVAL_FILE} does not exist (no ground truth was "
                        "evaluated).")
     titles = {"cloud": "Point cloud", "dsm": "DSM", "ortho": "Orthophoto"}
+    shown = {**titles, "tiepoints": "Depth maps against SfM tie points"}
     body = Markup()
-    for key in list(titles) + [k for k in data if k not in titles]:
+    for key in list(shown) + [k for k in data if k not in shown]:
         if key not in data:
             continue
         part = data[key]
-        body += Markup("<h3>") + esc(titles.get(key, key)) + Markup("</h3>")
+        body += Markup("<h3>") + esc(shown.get(key, key)) + Markup("</h3>")
         if not isinstance(part, dict):
             body += para(json.dumps(part))
         elif key == "cloud":
             body += _cloud_table(part)
+        elif key == "tiepoints":
+            body += _tiepoint_tables(part)
         else:
             body += table(("metric", "value"), _scalars(part))
     absent = [titles[k] for k in titles if k not in data]
     if absent:
         body += missing(f"Not evaluated: {', '.join(absent)}.")
     return body
+
+
+def sfm_section(run: RunFolder, images: Images) -> Markup:
+    """What ``d2hc sfm`` made of the photos, when the scene is its workspace: registered photos,
+    errors, cameras, GPS residuals, the photos left out and a map of the camera positions."""
+    from pipeline.sfm.workspace import SUMMARY_FILE
+
+    scene = (run.state or {}).get("scene")
+    path = Path(scene) / SUMMARY_FILE if scene else None
+    if path is None or not path.is_file():
+        return missing("No SfM summary: the scene's cameras did not come from d2hc sfm.")
+    try:
+        summary = json.loads(path.read_text())
+    except ValueError as exc:
+        return missing(f"{path} is unreadable ({exc}).")
+    registered, total = len(summary.get("registered", [])), summary.get("photos", 0)
+    rows = [("photos registered", f"{registered} of {total}"),
+            ("points", summary.get("points")),
+            ("mean reprojection error (px)", summary.get("mean_reprojection_error_px")),
+            ("mean track length", summary.get("mean_track_length")),
+            ("matching", summary.get("matcher"))]
+    georef = summary.get("georeference")
+    if georef:
+        r = georef["gps_residuals"]
+        rows += [("CRS", f"{georef['crs']} (model + {georef['offset_m']})"),
+                 ("GPS residual, horizontal RMS (m)", r["rms_horizontal_m"]),
+                 ("GPS residual, vertical RMS (m)", r["rms_vertical_m"]),
+                 ("CE90 / LE90 (m)", f"{r['ce90_m']:.2f} / {r['le90_m']:.2f}")]
+    else:
+        rows.append(("CRS", "none: the model is in its own frame (no GPS)"))
+    body = table(None, rows)
+    body += table(("camera", "model", "size", "photos", "parameters"),
+                  [(c["camera_id"], c["model"], f"{c['width']}x{c['height']}", c["photos"],
+                    ", ".join(f"{x:.4g}" for x in c["params"]))
+                   for c in summary.get("cameras", [])], numeric_from=3)
+    left = {**summary.get("skipped", {}), **summary.get("left_out", {})}
+    if left:
+        body += details(f"{len(left)} photos left out",
+                        table(("photo", "why"), sorted(left.items()), numeric_from=2))
+    try:
+        body += image(images.add("sfm_cameras.png", _camera_map(Path(scene), georef)),
+                      "camera positions")
+    except (OSError, ValueError) as exc:
+        body += missing(f"No camera map ({exc}).")
+    return body
+
+
+def _camera_map(workspace: Path, georef: dict | None) -> bytes:
+    from pipeline.georef import lonlat_to_crs
+    from pipeline.pycolmap_import import pycolmap
+    from pipeline.sfm.photos import scan_photos
+    from pipeline.sfm.workspace import IMAGES_DIR, MODEL_DIR
+
+    rec = pycolmap.Reconstruction(str(workspace / MODEL_DIR))
+    images = sorted((img for img in rec.images.values() if img.has_pose), key=lambda i: i.name)
+    centres = np.array([img.projection_center() for img in images])[:, :2]
+    gps = None
+    if georef:
+        photos = {p.name: p for p in scan_photos(workspace / IMAGES_DIR).photos}
+        found = [photos.get(img.name) for img in images]
+        if all(p is not None and p.has_gps for p in found):
+            gps = lonlat_to_crs([p.lon_deg for p in found], [p.lat_deg for p in found],
+                                [p.alt_m or 0.0 for p in found], georef["crs"])[:, :2] \
+                - np.asarray(georef["offset_m"][:2])
+    unit = "m, less the offset" if georef else "model units"
+    return figures.camera_map(centres, gps, [img.name for img in images], unit)
 
 
 def failures_section(run: RunFolder, images: Images) -> Markup:
@@ -385,6 +505,7 @@ SECTIONS: tuple[tuple[str, str, Section], ...] = (
     ("stages", "Stages", stages_section),
     ("workers", "Worker utilisation", workers_section),
     ("quality", "Quality", quality_section),
+    ("sfm", "Structure from motion", sfm_section),
     ("failures", "Failures", failures_section),
 )
 """(anchor, title, builder) of each section, in page order."""

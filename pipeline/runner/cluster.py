@@ -72,6 +72,17 @@ class LocalSizing:
     torch_threads: int
 
 
+def task_torch_threads(cluster: ClusterSection, torch_threads: int) -> int:
+    """torch threads a task gets when it runs on this machine: ``model.torch_threads`` when set,
+    else all CPUs (synchronous) or the CPUs shared out as for a LocalCluster (``local_sizing``;
+    an external cluster's workers share out their own hosts' CPUs the same way)."""
+    if torch_threads:
+        return int(torch_threads)
+    if cluster.scheduler_address == SYNCHRONOUS:
+        return usable_cpus()
+    return local_sizing(cluster, 0).torch_threads
+
+
 def local_sizing(cluster: ClusterSection, torch_threads: int, cpus: int | None = None,
                  memory_bytes: int | None = None) -> LocalSizing:
     """Size a LocalCluster: ``n_workers`` 0 means one worker per CPU, at most one per 3 GB of
@@ -219,14 +230,26 @@ def close_local_workers(local, timeout_s: float = WORKER_EXIT_S) -> None:
     local.sync(close_all)
 
 
+def task_slots(client) -> dict[str, int]:
+    """The cluster's workers now, the tasks they run at once (threads) and the workers with the
+    resource GPU; synchronous (None): one of each but GPUs."""
+    if client is None:
+        return {"workers": 1, "threads": 1, "gpu_workers": 0}
+    workers = client.scheduler_info().get("workers", {})
+    return {"workers": len(workers),
+            "threads": sum(w.get("nthreads", 0) for w in workers.values()),
+            "gpu_workers": sum(1 for w in workers.values()
+                               if w.get("resources", {}).get("GPU", 0) > 0)}
+
+
 def describe_client(client) -> str:
     """One line: scheduler, workers and dashboard (or why there is none)."""
     if client is None:
         return "scheduler: synchronous (every task in this process)"
     info = client.scheduler_info()
-    workers = info.get("workers", {})
-    threads = sum(w.get("nthreads", 0) for w in workers.values())
-    line = f"scheduler: {client.scheduler.address}, {len(workers)} workers, {threads} threads"
+    slots = task_slots(client)
+    line = (f"scheduler: {client.scheduler.address}, {slots['workers']} workers, "
+            f"{slots['threads']} threads")
     link = client.dashboard_link if importlib.util.find_spec("bokeh") else None  # it serves it
     if link and _has_dashboard(info):
         return f"{line}; dashboard: {link}"
@@ -239,7 +262,4 @@ def _has_dashboard(info: dict) -> bool:
 
 def gpu_workers(client) -> int:
     """Workers that advertise the resource GPU."""
-    if client is None:
-        return 0
-    return sum(1 for w in client.scheduler_info().get("workers", {}).values()
-               if w.get("resources", {}).get("GPU", 0) > 0)
+    return task_slots(client)["gpu_workers"]

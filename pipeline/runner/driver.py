@@ -15,9 +15,9 @@ Results downstream of work redone in this run are cleared first: a filter redone
 tile plan (and so fuse and merge) is redone; a fuse redone means merge and the rasters are
 redone; a DSM redone means the orthophoto is redone. A view whose filter ran without some
 neighbours' depth (their infer had failed) is filtered again once those neighbours are
-retried. The driver writes ``OUT/run.json`` (state, times; read by ``d2hc status``), appends
-each finished task's report to ``OUT/tasks.jsonl``, and refuses to start while another live
-driver holds the folder.
+retried. The driver writes ``OUT/run.json`` (state, times, the cluster's task slots; read by
+``d2hc status``), appends each finished task's report to ``OUT/tasks.jsonl``, and refuses to
+start while another live driver holds the folder.
 """
 
 from __future__ import annotations
@@ -52,7 +52,9 @@ from pipeline.runner.tileplan import (DSM_FILE, GAINS_KEY, MOSAIC_KEY, ORTHO_FIL
                                      RASTER_DIR, REPORT_FILE, raster_products, read_tile_plan,
                                      stage_totals, tile_keys_path, tile_path)
 from pipeline.scene import Scene
+from pipeline.sizing import describe_sizing, resolve_max_size
 from pipeline.store import STAGE_NAMES, FailureRecord, RunStore
+from pipeline.view_cost import estimate_line
 from tiling import ProductFrame, crs_ground_frame, ground_frame_from_cameras
 
 log = logging.getLogger("d2hc.run")
@@ -157,6 +159,24 @@ def scene_size(scene: Scene) -> tuple[int, int]:
     return next(iter(sizes))
 
 
+def _with_scene_crs(config: RunConfig, scene: Scene) -> RunConfig:
+    """``config`` with ``scene.crs`` from the scene's files (a georeferenced ``d2hc sfm``
+    workspace) when the config sets none; ValueError when the two name different CRSs."""
+    if scene.crs is None:
+        return config
+    if config.scene.crs is None:
+        log.info("scene %s is georeferenced in %s (d2hc sfm): products in that CRS", scene.root,
+                 scene.crs)
+        return replace(config, scene=replace(config.scene, crs=scene.crs))
+    import pyproj
+
+    if not pyproj.CRS.from_user_input(config.scene.crs).equals(pyproj.CRS.from_user_input(scene.crs)):
+        raise ValueError(f"scene.crs {config.scene.crs!r}: the scene {scene.root} is "
+                         f"georeferenced in {scene.crs} (its d2hc_sfm.json); expected that CRS "
+                         "or no scene.crs")
+    return config
+
+
 def checkpoint_fingerprint(config: RunConfig) -> str:
     """sha256 of the checkpoint file (network), or a constant naming the plane sweep."""
     if config.model.estimator != "network":
@@ -214,6 +234,7 @@ def prepare_run(scene_path: str | os.PathLike, out: str | os.PathLike, config: R
         if len(scene) == 0:
             raise ValueError(f"scene {scene_path} has no views")
         height, width = scene_size(scene)
+        config = _with_scene_crs(config, scene)
         if config.scene.crs is not None:
             check_scene_in_crs(scene.to_file_coordinates(
                 np.stack([v.center_world for v in scene.views])), config.scene.crs)
@@ -221,6 +242,11 @@ def prepare_run(scene_path: str | os.PathLike, out: str | os.PathLike, config: R
         if created:
             shutil.rmtree(out, ignore_errors=True)
         raise
+    sizing = describe_sizing(config.scene.max_size_px, scene)   # None unless "auto"
+    if sizing:
+        log.info("%s", sizing)
+    config = replace(config, scene=replace(   # "auto" recorded (and fingerprinted) as resolved
+        config.scene, max_size_px=resolve_max_size(config.scene.max_size_px, scene)))
     warn_if_short_of_space(out, run_bytes_estimate(len(scene), height, width) - folder_bytes(out),
                            log)
     checkpoint = checkpoint_fingerprint(config)
@@ -230,6 +256,8 @@ def prepare_run(scene_path: str | os.PathLike, out: str | os.PathLike, config: R
                                     restart_from=restart_from)
     write_text_atomic(out / CONFIG_FILE, "# resolved config of the last d2hc run in this folder\n"
                        + config_yaml(config))
+    if log.isEnabledFor(logging.INFO) and len(store.done_keys("infer")) < len(scene):
+        log.info("%s", estimate_line(config, scene))   # about a second of measuring
     cameras = np.stack([v.cam_from_world for v in scene.views])
     if config.scene.crs is None:
         frame = ground_frame_from_cameras(cameras, method=config.ground.up_method)
@@ -537,6 +565,7 @@ def _run_pipeline(scene_path, out, config, restart_from, client, progress, clock
             scheduler = clusters.describe_client(active)
             log.info("%s", scheduler)
             state["scheduler"] = scheduler
+            state.update(clusters.task_slots(active))   # read by d2hc status's estimate
             _write_run_state(out, state)
             if config.cluster.use_gpu and active is not None and not clusters.gpu_workers(active):
                 log.warning("cluster.use_gpu: no worker has the resource GPU yet; infer tasks "

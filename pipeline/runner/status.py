@@ -1,27 +1,35 @@
 """``d2hc status OUT``: where a run stands, read from the run folder alone (no scheduler).
 
 Per stage: keys done / total, failed keys with their error, and the rate at which the current
-(or last) run has been marking keys done, from the done markers' modification times; the
-estimated time left for a stage is its remaining keys at that rate. Infer and filter run side
-by side, so the run's estimate is the longer of the two plus the tile-keyed stages' estimates;
-stages that have not started yet are named instead of estimated.
+(or last) run finishes keys: the tasks it runs at once (its task slots: the cluster's threads,
+recorded in ``OUT/run.json`` when the driver started) over the mean task seconds per key of
+that stage's tasks finished in this run (``OUT/tasks.jsonl``). A stage's remaining time is its
+remaining keys at that rate; the run's is the sum over the stages (they share the slots; infer
+on GPU workers has slots of its own and overlaps filter, so the longer of the two counts).
+Stages that have no finished task in this run yet are named instead of estimated.
 """
 
 from __future__ import annotations
 
+import json
 import os
+import re
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 from pipeline.runner.driver import driver_alive, read_run_state
+from pipeline.runner.tasks import TASK_LOG_FILE
 from pipeline.runner.tileplan import read_tile_plan, stage_totals
 from pipeline.store import STAGES, FailureRecord, RunStore
+
+_SCHEDULER_THREADS = re.compile(r"(\d+) workers, (\d+) threads")
 
 
 @dataclass(frozen=True)
 class StageStatus:
-    """Keys done / total (None: not known yet), failed, and the recent rate (keys per second)."""
+    """Keys done / total (None: not known yet), failed, the rate (keys per second) and the time
+    left (seconds) at it."""
 
     stage: str
     done: int
@@ -47,16 +55,56 @@ class RunStatus:
     error: str | None = None
 
 
-def _recent_marker_times(folder: Path, since: float) -> list[float]:
-    if not folder.is_dir():
+def run_task_lines(out: Path, started_unix: float | None) -> list[dict]:
+    """The lines of ``OUT/tasks.jsonl`` that the run started at ``started_unix`` (driver clock,
+    ``OUT/run.json``) appended; without a start, those of the last run in the file. Torn or
+    unreadable lines (a full disk) are skipped."""
+    lines = []
+    try:
+        with open(out / TASK_LOG_FILE) as f:
+            for text in f:
+                try:
+                    line = json.loads(text)
+                except ValueError:
+                    continue
+                if isinstance(line, dict) and isinstance(line.get("run_started_unix"),
+                                                         (int, float)):
+                    lines.append(line)
+    except OSError:
         return []
-    times = []
-    for entry in os.scandir(folder):
-        if entry.name.endswith(".json") and not entry.name.startswith("."):
-            mtime = entry.stat().st_mtime
-            if mtime >= since:
-                times.append(mtime)
-    return sorted(times)
+    if started_unix is None:
+        started_unix = max((line["run_started_unix"] for line in lines), default=0.0)
+    return [line for line in lines if line["run_started_unix"] >= started_unix]
+
+
+def task_slots(state: dict, lines: list[dict]) -> int:
+    """Tasks the run's cluster runs at once: the threads ``OUT/run.json`` records when the
+    driver started, else those of its scheduler line ("N workers, M threads"; 1 when
+    synchronous), else (none yet: an adaptive cluster starting from 0) the workers seen
+    finishing tasks in ``lines``; at least 1."""
+    threads = state.get("threads")
+    if not isinstance(threads, int) or threads < 1:
+        scheduler = state.get("scheduler") or ""
+        found = _SCHEDULER_THREADS.search(scheduler)
+        threads = int(found.group(2)) if found else 1 if "synchronous" in scheduler else 0
+    if threads < 1:
+        threads = len({line.get("worker") for line in lines})
+    return max(1, threads)
+
+
+def seconds_per_key(lines: list[dict], stage: str) -> float | None:
+    """Mean task seconds per key ``stage``'s tasks in ``lines`` computed (None: none did)."""
+    tasks = [line for line in lines if line.get("stage") == stage and line.get("computed")]
+    keys = sum(len(line["computed"]) for line in tasks)
+    return sum(float(line.get("seconds", 0.0)) for line in tasks) / keys if keys else None
+
+
+def _gpu_slots(state: dict, config: dict) -> int | None:
+    """Infer's own task slots when it runs on GPU workers (``cluster.use_gpu``), else None."""
+    gpus = state.get("gpu_workers")
+    if config.get("cluster", {}).get("use_gpu") and isinstance(gpus, int) and gpus > 0:
+        return gpus
+    return None
 
 
 def run_status(out: str | os.PathLike) -> RunStatus:
@@ -73,25 +121,26 @@ def run_status(out: str | os.PathLike) -> RunStatus:
     end = now if running else state.get("finished_unix") or now
     plan = read_tile_plan(out) if store.is_done("tile", "run") else None
     totals = stage_totals(store.shape[0], plan, store.config)
+    lines = run_task_lines(out, started)
+    slots, gpu_slots = task_slots(state, lines), _gpu_slots(state, store.config)
     stages = []
     for spec, (stage, done, failed, _) in zip(STAGES, store.summary()):
-        times = _recent_marker_times(out / "done" / stage, started or 0.0)
-        rate = eta = None
-        if len(times) >= 2 and times[-1] > times[0]:
-            rate = (len(times) - 1) / (times[-1] - times[0])
-        total = totals[stage]
+        per_key = seconds_per_key(lines, stage)
+        stage_slots = gpu_slots if stage == "infer" and gpu_slots else slots
+        rate = stage_slots / per_key if per_key else None
+        total, eta = totals[stage], None
         if total is not None and done >= total:
             eta = 0.0
         elif rate and total is not None:
-            eta = (total - done - failed) / rate
+            eta = max(total - done - failed, 0) / rate
         stages.append(StageStatus(stage, done, total, failed, rate, eta))
     eta, unknown = None, ()
     if label == "running":
         known = {s.stage: s.eta_s for s in stages if s.eta_s is not None}
         unknown = tuple(s.stage for s in stages if s.eta_s is None)
         view = [known[s] for s in ("infer", "filter") if s in known]
-        eta = (max(view) if view else 0.0) + sum(known.get(s.stage, 0.0) for s in stages
-                                                 if s.stage not in ("infer", "filter"))
+        eta = ((max(view) if gpu_slots else sum(view)) if view else 0.0) + sum(
+            known.get(s.stage, 0.0) for s in stages if s.stage not in ("infer", "filter"))
     return RunStatus(out=out, state=label, started_unix=started,
                      elapsed_s=None if started is None else end - started, stages=tuple(stages),
                      failures=tuple(store.failures()), eta_s=eta, eta_unknown=unknown,

@@ -34,8 +34,9 @@ def test_merged_cloud_matches_ground_truth(reference_run, run_scene):
         [(8, 8, 0), (8, 8, 0), (1, 1, 0), (tiles, tiles, 0), (1, 1, 0), (tiles + 1, tiles + 1, 0),
          (tiles + 2, tiles + 2, 0), (1, 1, 0)]
     assert by_stage["infer"].computed == 8 and by_stage["filter"].computed == 8
-    assert yaml.safe_load((out / "config.yaml").read_text()) == to_dict(run_config())
-    assert RunStore.open(out).config == to_dict(run_config())
+    resolved = to_dict(run_config("scene.max_size_px=null"))   # auto, on 128x96 files
+    assert yaml.safe_load((out / "config.yaml").read_text()) == resolved
+    assert RunStore.open(out).config == resolved
 
 
 def test_every_point_names_the_view_it_was_seen_from(reference_run, run_scene):

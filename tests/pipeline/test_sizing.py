@@ -6,7 +6,8 @@ import pytest
 
 from pipeline.image_io import read_image
 from pipeline.scene import ImageTransform, Scene, View
-from pipeline.sizing import check_scene_sizes, fit_scene, plan_transform, source_camera
+from pipeline.sizing import (AUTO_MAX_SIZE_PX, check_scene_sizes, describe_sizing, fit_scene,
+                             plan_transform, resolve_max_size, source_camera)
 
 K_SOURCE = np.array([[180.0, 0.0, 101.3], [0.0, 175.0, 77.9], [0.0, 0.0, 1.0]])
 SOURCE_SIZE = (203, 157)
@@ -94,3 +95,48 @@ def test_check_scene_sizes_names_view_and_accepted_sizes(tmp_path):
 def test_too_small_image_is_an_error():
     with pytest.raises(ValueError, match="smaller than the size multiple 8"):
         plan_transform((30, 20), max_size=8, multiple=8)
+
+
+def _views_of(tmp_path, *sizes):
+    """A scene of one view per (width, height), never read (sizing only plans from the sizes)."""
+    def K(w, h):
+        return np.array([[0.8 * w, 0, (w - 1) / 2], [0, 0.8 * w, (h - 1) / 2], [0, 0, 1]])
+
+    views = tuple(View(name=f"{i:08d}", image_path=tmp_path / f"{i:08d}.jpg", width=w, height=h,
+                       K=K(w, h), cam_from_world=np.eye(4)) for i, (w, h) in enumerate(sizes))
+    return Scene(root=tmp_path, layout="test", views=views)
+
+
+def test_auto_reads_drone_photos_at_the_size_the_network_is_trained_for(tmp_path):
+    scene = _views_of(tmp_path, (4000, 3000), (4000, 3000))
+    fitted = fit_scene(scene, max_size="auto")
+    assert {(v.width, v.height) for v in fitted.views} == {(AUTO_MAX_SIZE_PX, 576)} == {(768, 576)}
+    assert resolve_max_size("auto", fitted) == 768
+    np.testing.assert_allclose(fitted.views[0].K, fit_scene(scene, max_size=768).views[0].K)
+    assert describe_sizing("auto", fitted) == ("scene.max_size_px auto: 4000x3000 photos resized "
+                                               "to 768x576 (set scene.max_size_px to choose)")
+    portrait = fit_scene(_views_of(tmp_path, (5472, 3648), (3648, 5472)), max_size="auto")
+    assert [(v.width, v.height) for v in portrait.views] == [(768, 512), (512, 768)]
+    assert "5472x3648 photos (1 view) resized to 768x512; 3648x5472" in describe_sizing(
+        "auto", portrait)
+
+
+def test_auto_reads_small_images_as_they_are(tmp_path):
+    scene = _views_of(tmp_path, (128, 96), (768, 576))
+    for auto, full in zip(fit_scene(scene, "auto").views, fit_scene(scene, None).views):
+        assert auto.transform is full.transform is None
+        np.testing.assert_array_equal(auto.K, full.K)
+    assert resolve_max_size("auto", fit_scene(scene, "auto")) is None  # fingerprinted as None
+    assert "128x96 photos (1 view) read at their size" in describe_sizing("auto", scene)
+    cropped = fit_scene(_scene(tmp_path), "auto").views[0]         # 203x157: only the crop
+    assert (cropped.width, cropped.height) == (200, 156)
+    assert fit_scene(_scene(tmp_path), None).views[0].transform == cropped.transform
+
+
+def test_explicit_sizes_and_none_keep_their_meaning(tmp_path):
+    scene = _views_of(tmp_path, (4000, 3000))
+    assert (fit_scene(scene, 1000).views[0].width, fit_scene(scene, 1000).views[0].height) == \
+        (1000, 748)
+    assert fit_scene(scene, None).views[0].transform is None
+    assert resolve_max_size(1000, scene) == 1000 and resolve_max_size(None, scene) is None
+    assert describe_sizing(1000, scene) is None and describe_sizing(None, scene) is None

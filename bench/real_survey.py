@@ -1,0 +1,99 @@
+"""A real drone survey end to end: ``d2hc sfm`` on a block of its photos, then ``d2hc run`` on
+the workspace and ``d2hc eval --tiepoints``; prints registration, GPS residuals, the tie-point
+check and seconds per stage. The photos are read from a folder given on the command line (e.g.
+the CC0 survey OpenDroneMap-ja/odm_data_caliterra); nothing of it is committed.
+
+    python bench/real_survey.py PHOTOS --out /tmp/real --photos 40 [--sfm-size 1600]
+        [--run-size 768] [--estimator network] [--skip-run]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from pipeline.sfm import SfmOptions, run_sfm
+from pipeline.sfm.photos import IMAGE_SUFFIXES
+
+
+def cpu_flags() -> str:
+    flags = set()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                flags.update(line.split(":", 1)[1].split())
+                break
+    except OSError:
+        pass
+    wanted = ("avx2", "avx512f", "avx512_bf16", "amx_bf16")
+    return " ".join(f for f in wanted if f in flags) or "unknown"
+
+
+def block(photos: Path, count: int, folder: Path) -> Path:
+    """The first ``count`` photos (by name) of ``photos``, linked into ``folder``."""
+    folder.mkdir(parents=True, exist_ok=True)
+    names = sorted(p for p in photos.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)[:count]
+    for path in names:
+        target = folder / path.name
+        if not target.exists():
+            target.symlink_to(path.resolve())
+    return folder
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("photos", type=Path)
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--photos", dest="count", type=int, default=40)
+    parser.add_argument("--sfm-size", type=int, default=1600)
+    parser.add_argument("--run-size", default="768")
+    parser.add_argument("--estimator", default="network", choices=("network", "planesweep"))
+    parser.add_argument("--skip-run", action="store_true", help="SfM only")
+    args = parser.parse_args()
+
+    print(f"cpu flags: {cpu_flags()}")
+    folder = block(args.photos, args.count, args.out / "photos")
+    started = time.perf_counter()
+    result = run_sfm(folder, args.out / "ws", SfmOptions(max_size_px=args.sfm_size))
+    sfm_s = time.perf_counter() - started
+    r = (result.georeference or {}).get("gps_residuals", {})
+    print(f"sfm: {len(result.registered)}/{result.photos} registered "
+          f"({100 * len(result.registered) / result.photos:.0f}%), {result.points} points, "
+          f"reprojection {result.mean_reprojection_error_px:.2f} px, track "
+          f"{result.mean_track_length:.1f}, {result.matcher}; {sfm_s:.0f} s "
+          f"({', '.join(f'{k} {v:.0f} s' for k, v in result.seconds.items())})")
+    if r:
+        print(f"gps: {result.georeference['crs']}, horizontal RMS {r['rms_horizontal_m']:.2f} m, "
+              f"vertical RMS {r['rms_vertical_m']:.2f} m, CE90 {r['ce90_m']:.2f} m, LE90 "
+              f"{r['le90_m']:.2f} m, {r.get('inliers', r['num'])}/{r['num']} inliers")
+    if args.skip_run:
+        return 0
+    out = args.out / f"run_{args.run_size}_{args.estimator}"
+    shutil.rmtree(out, ignore_errors=True)
+    cli = [sys.executable, "-m", "pipeline.cli"]
+    started = time.perf_counter()
+    subprocess.run([*cli, "run", str(args.out / "ws"), str(out), "--no-progress", "--set",
+                    f"scene.max_size_px={args.run_size}", "--set",
+                    f"model.estimator={args.estimator}"], check=True)
+    run_s = time.perf_counter() - started
+    stages = json.loads((out / "run.json").read_text()).get("stage_wall_s", {})
+    print(f"run: {run_s:.0f} s ({', '.join(f'{k} {v:.0f} s' for k, v in stages.items())})")
+    done = subprocess.run([*cli, "eval", "--tiepoints", str(out)], check=True,
+                          capture_output=True, text=True)
+    overall = json.loads(done.stdout)["tiepoints"]["overall"]
+    print("| maps | within 0.1% | 0.25% | 0.5% | 1% | off > 1% | with depth |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    for name, s in overall.items():
+        print(f"| {name} | {s['within_0.1pct']:.3f} | {s['within_0.25pct']:.3f} | "
+              f"{s['within_0.5pct']:.3f} | {s['within_1pct']:.3f} | {s['over_1pct']:.3f} | "
+              f"{s['share_with_depth']:.3f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,78 @@
+"""``d2hc sfm PHOTOS WORKSPACE``: structure from motion on a folder of photos with pycolmap,
+georeferenced from their GPS; WORKSPACE is then a COLMAP scene for ``d2hc run``.
+
+Exit status: 0 when a model was made (photos left out are listed), 2 for a usage or input
+error (no usable photos, none registered).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from pipeline.commands.run import positive_int
+
+
+def format_result(result) -> str:
+    """The lines printed at the end of ``d2hc sfm``."""
+    lines = [f"d2hc sfm: {result.workspace}: {len(result.registered)} of {result.photos} photos "
+             f"registered, {result.points:,} points, reprojection error "
+             f"{result.mean_reprojection_error_px:.2f} px, mean track length "
+             f"{result.mean_track_length:.1f} ({result.matcher} matching)"]
+    for cam in result.cameras:
+        lines.append(f"  camera {cam['camera_id']}: {cam['model']} {cam['width']}x{cam['height']}"
+                     f", {cam['photos']} photos")
+    georef = result.georeference
+    if georef is None:
+        lines.append("  no georeference: the model is in its own frame (products in a local "
+                     "ground frame)")
+    else:
+        r = georef["gps_residuals"]
+        lines.append(f"  georeferenced in {georef['crs']} (model + {georef['offset_m'][:2]} m): "
+                     f"camera centres vs GPS RMS {r['rms_horizontal_m']:.2f} m horizontal, "
+                     f"{r['rms_vertical_m']:.2f} m vertical, CE90 {r['ce90_m']:.2f} m, LE90 "
+                     f"{r['le90_m']:.2f} m ({r['num']} photos)")
+    for name, why in sorted({**result.skipped, **result.left_out}.items()):
+        lines.append(f"  left out {name}: {why}")
+    if result.reused:
+        lines.append("  the model of an earlier d2hc sfm with these photos and settings: "
+                     "nothing redone")
+    else:
+        lines.append("  " + ", ".join(f"{k} {v:.1f} s" for k, v in result.seconds.items()))
+    lines.append(f"  next: d2hc run {result.workspace} OUT")
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    from pipeline.sfm import SfmOptions, run_sfm
+
+    options = SfmOptions(max_size_px=args.max_size, matcher=args.matcher, mapper=args.mapper,
+                         camera_model=args.camera_model, gps_accuracy_m=args.gps_accuracy,
+                         exhaustive_max_photos=args.exhaustive_max)
+    result = run_sfm(args.photos, args.workspace, options,
+                     progress=not args.no_progress and sys.stderr.isatty())
+    print(format_result(result))
+    return 0
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "sfm", help="cameras from a folder of photos (pycolmap SfM, georeferenced by GPS)",
+        description=__doc__.split("\n\n")[0])
+    parser.add_argument("photos", help="folder of photos (JPEG/PNG/TIFF with EXIF)")
+    parser.add_argument("workspace", help="COLMAP workspace to write (a rerun continues it)")
+    parser.add_argument("--max-size", type=positive_int("--max-size"), default=1600, metavar="PX",
+                        help="longest side of the copies features are found on (default 1600)")
+    parser.add_argument("--matcher", default="auto",
+                        choices=("auto", "exhaustive", "spatial", "sequential"),
+                        help="pair selection (auto: exhaustive up to --exhaustive-max photos, "
+                             "else spatial by GPS, or sequential without GPS)")
+    parser.add_argument("--exhaustive-max", type=positive_int("--exhaustive-max"), default=60,
+                        metavar="N", help="largest set matched exhaustively by auto (60)")
+    parser.add_argument("--mapper", default="incremental", choices=("incremental", "global"))
+    parser.add_argument("--camera-model", default="SIMPLE_RADIAL", metavar="MODEL",
+                        help="COLMAP lens model of every camera (default SIMPLE_RADIAL)")
+    parser.add_argument("--gps-accuracy", type=float, default=10.0, metavar="M",
+                        help="GPS accuracy in metres: the alignment's RANSAC threshold (10)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.set_defaults(func=run)

@@ -1,0 +1,224 @@
+"""A run's depth maps against the SfM tie points of its COLMAP scene, without ground truth
+(``d2hc eval --tiepoints OUT``).
+
+The run folder says what to read: ``OUT/run.json`` names the scene, the store's resolved config
+how the run sized its views (``scene.max_size_px``, ``scene.size_multiple``), and the store's
+scene fingerprint that the scene read again is the one the run read. The tie points are the
+points3D of the sparse model the run read (the scene's own, or the undistorted one in
+``OUT/work/undistorted`` for a model with lens distortion) seen by at least
+``MIN_TRACK_LENGTH`` images, moved into the scene's coordinates by the shift between the
+model's and the views' poses (``model_to_scene_shift``: the recentring, whatever else
+``Scene.world_offset`` holds, such as a georeferenced workspace's offset). Per view,
+``fusion.tiepoints.view_errors`` scores the raw depth (``depth``), the filtered depth
+(``filtered_depth`` where ``mask``: its ``share_with_depth`` is the share of tie points the
+filter kept) and the flat-plane oracle; the overall figures pool every (view, tie point) pair.
+Nothing in ``OUT`` is written, except that a distorted model whose undistorted copy in
+``OUT/work`` is gone is undistorted there again (as resuming the run would).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path, PurePosixPath
+
+import numpy as np
+
+from fusion.tiepoints import PLANE, REL_THRESHOLDS, error_summary, view_errors
+from pipeline.scene import Scene
+
+MIN_TRACK_LENGTH = 3
+"""A tie point is an SfM point observed by at least this many images."""
+MAPS = ("depth", "filtered_depth")
+"""The run's depth maps that are scored, in table order; the oracle is scored where the first
+has depth."""
+PRINTED_VIEWS = 50
+"""``tiepoint_table`` lists at most this many views (the JSON holds all)."""
+
+
+def _run_scene(out: Path):
+    """(scene folder, the scene as the run read it, the store) of the run folder ``out``."""
+    from configs.loader import build_dataclass
+    from pipeline.config import SceneSection
+    from pipeline.fingerprint import scene_fingerprint
+    from pipeline.readers import detect_layout, read_scene
+    from pipeline.runner.driver import RUN_STATE_FILE, WORK_DIR, read_run_state
+    from pipeline.store import RunStore
+
+    state_path = out / RUN_STATE_FILE
+    state = read_run_state(out) if out.is_dir() else None
+    if state is None:
+        raise ValueError(f"{state_path}: not found; expected the run folder of a d2hc run "
+                         "(d2hc run SCENE OUT writes it)")
+    if not isinstance(state, dict) or not isinstance(state.get("scene"), str):
+        raise ValueError(f"{state_path}: no 'scene' field; expected the scene folder the run read")
+    try:
+        store = RunStore.open(out)
+    except FileNotFoundError as exc:
+        raise ValueError(f"{out / 'store.zarr'}: no run store; expected the run's depth maps "
+                         "(d2hc run SCENE OUT writes them)") from exc
+    scene_path = Path(state["scene"])
+    layout = detect_layout(scene_path)
+    if layout != "colmap":
+        raise ValueError(f"{scene_path}: a {layout} scene has no SfM tie "
+                         "points; --tiepoints expects a COLMAP scene (cameras, images and "
+                         "points3D .bin|txt in sparse/, sparse/0/ or the folder itself)")
+    section = build_dataclass(SceneSection, store.config.get("scene") or {},
+                              where=f"{store.zarr_path} config scene")
+    scene = read_scene(scene_path, work_dir=out.resolve() / WORK_DIR,
+                       max_size=section.max_size_px, multiple=section.size_multiple)
+    recorded = store.recorded_fingerprints().get("infer", {}).get("scene")
+    if recorded != scene_fingerprint(scene):
+        raise ValueError(f"{scene_path}: differs from the scene the run {out} was made of (its "
+                         "cameras, sizes or pairs changed); expected the run's scene as it was")
+    return scene_path, scene, store
+
+
+def _model_folders(scene: Scene, scene_path: Path, out: Path) -> tuple[Path, Path]:
+    """(model folder, image folder) of the sparse model the run read: the undistorted one in
+    ``OUT/work`` when the scene's views are its images, else the scene's own."""
+    from pipeline.readers.colmap import UNDISTORTED_DIR, find_colmap_model
+    from pipeline.runner.driver import WORK_DIR
+
+    undistorted = out.resolve() / WORK_DIR / UNDISTORTED_DIR
+    root = (undistorted if all(Path(v.image_path).is_relative_to(undistorted)
+                               for v in scene.views) else scene_path)
+    model_dir, image_dir = find_colmap_model(root)
+    return model_dir, image_dir
+
+
+def model_to_scene_shift(model_cams_from_world, scene_cams_from_world, where: Path
+                         ) -> np.ndarray:
+    """(3,) ``s`` with scene point = model point - s, from (N, 4, 4) poses of the same images in
+    the model and in the scene (``Scene.recentred``: ``t_scene = t_model + R s``); ValueError
+    when the poses differ by more than one translation."""
+    model = np.asarray(model_cams_from_world, dtype=np.float64)
+    scene = np.asarray(scene_cams_from_world, dtype=np.float64)
+    R = model[:, :3, :3]
+    shifts = np.einsum("nji,nj->ni", R, scene[:, :3, 3] - model[:, :3, 3])
+    shift = np.median(shifts, axis=0)
+    scale = 1.0 + np.abs(model[:, :3, 3]).max()
+    if (not np.allclose(R, scene[:, :3, :3], atol=1e-9)
+            or np.abs(shifts - shift).max() > 1e-9 * scale):
+        raise ValueError(f"{where}: the model's poses differ from the scene's by more than one "
+                         "translation; expected the model the run read")
+    return shift
+
+
+def read_tie_points(scene: Scene, model_dir: Path, image_dir: Path,
+                    min_track_length: int = MIN_TRACK_LENGTH):
+    """(points_world (P, 3), point_idx (M,), view_idx (M,)): the model's points seen by at
+    least ``min_track_length`` images, in scene coordinates, and each (point, view)
+    observation by a view of ``scene`` (views matched by image file)."""
+    from pipeline.pycolmap_import import pycolmap
+
+    rec = pycolmap.Reconstruction(str(model_dir))
+    view_of_name = {PurePosixPath(Path(v.image_path).relative_to(image_dir)).as_posix(): k
+                    for k, v in enumerate(scene.views)}
+    view_of_image = {i: view_of_name[img.name] for i, img in rec.images.items()
+                     if img.name in view_of_name}
+    xyz, point_idx, view_idx = [], [], []
+    for _, point in sorted(rec.points3D.items(), key=lambda item: item[0]):
+        if point.track.length() < min_track_length:
+            continue
+        views = sorted({view_of_image[e.image_id] for e in point.track.elements
+                        if e.image_id in view_of_image})
+        point_idx.extend([len(xyz)] * len(views))
+        view_idx.extend(views)
+        xyz.append(point.xyz)
+    if not xyz:
+        raise ValueError(f"{model_dir}: no point of points3D is seen by {min_track_length} or "
+                         "more registered images; expected an SfM model with tie points")
+    images = sorted(view_of_image)
+    shift = model_to_scene_shift(
+        [np.vstack([rec.images[i].cam_from_world().matrix(), [0, 0, 0, 1]]) for i in images],
+        [scene.views[view_of_image[i]].cam_from_world for i in images], model_dir)
+    points = np.asarray(xyz, dtype=np.float64).reshape(-1, 3) - shift
+    return points, np.asarray(point_idx, np.int64), np.asarray(view_idx, np.int64)
+
+
+def _view_maps(store, v: int) -> dict[str, np.ndarray] | str:
+    """The view's maps by name (``filtered_depth`` 0 outside ``mask``), or why there are none."""
+    from pipeline.store import CorruptChunkError
+
+    for stage in ("infer", "filter"):
+        if not store.is_done(stage, v):
+            return f"{stage} not done"
+    try:
+        depth, filtered, mask = (store.read(n, v) for n in ("depth", "filtered_depth", "mask"))
+    except CorruptChunkError as exc:
+        return str(exc)
+    return {"depth": depth, "filtered_depth": np.where(mask, filtered, 0.0)}
+
+
+def evaluate_tiepoints(out: str | os.PathLike, min_track_length: int = MIN_TRACK_LENGTH) -> dict:
+    """The run's depth maps at the tie points of its scene, per view and pooled over views.
+
+    Returns ``{"run", "scene", "model", "min_track_length", "thresholds", "num_tie_points",
+    "num_observations", "num_views", "skipped_views", "overall", "per_view"}``: ``overall`` and
+    each ``per_view`` entry (``view``, ``name``, ``num_observed``) hold an
+    ``fusion.tiepoints.error_summary`` for each of ``MAPS`` and for ``"plane"``;
+    ``skipped_views`` lists the views without maps (``view``, ``name``, ``reason``).
+    ValueError (one line, naming the file) when ``out`` holds no run or its scene no sparse model.
+    """
+    out = Path(out)
+    scene_path, scene, store = _run_scene(out)
+    model_dir, image_dir = _model_folders(scene, scene_path, out)
+    points, point_idx, view_idx = read_tie_points(scene, model_dir, image_dir, min_track_length)
+    order = np.argsort(view_idx, kind="stable")
+    bounds = np.searchsorted(view_idx[order], np.arange(len(scene) + 1))
+    names = (*MAPS, PLANE)
+    pooled = {name: [] for name in names}
+    per_view, skipped = [], []
+    for v, view in enumerate(scene.views):
+        maps = _view_maps(store, v)
+        if isinstance(maps, str):
+            skipped.append({"view": v, "name": view.name, "reason": maps})
+            continue
+        observed = point_idx[order[bounds[v]:bounds[v + 1]]]
+        errors = view_errors(points[observed], view.K, view.cam_from_world, maps,
+                             oracle_on=MAPS[0]).errors
+        for name in names:
+            pooled[name].append(errors[name])
+        per_view.append({"view": v, "name": view.name, "num_observed": len(observed),
+                         **{name: error_summary(errors[name]) for name in names}})
+    overall = {name: error_summary(np.concatenate(pooled[name]) if pooled[name] else np.zeros(0))
+               for name in names}
+    return {"run": str(out), "scene": str(scene_path), "model": str(model_dir),
+            "min_track_length": int(min_track_length), "thresholds": list(REL_THRESHOLDS),
+            "num_tie_points": len(points), "num_observations": len(point_idx),
+            "num_views": len(per_view), "skipped_views": skipped, "overall": overall,
+            "per_view": per_view}
+
+
+def _pct(value: float) -> str:
+    return "-" if np.isnan(value) else f"{100 * value:.1f}"
+
+
+def tiepoint_table(result: dict) -> str:
+    """``evaluate_tiepoints``' result as text: the overall table (shares in %), then one line
+    per view (at most ``PRINTED_VIEWS``): each map's share within the largest threshold and the
+    share of the view's tie points the filtered depth kept."""
+    labels = {"depth": "depth", "filtered_depth": "filtered depth", PLANE: "plane (oracle)"}
+    pcts = [f"{t * 100:g}" for t in result["thresholds"]]
+    top = pcts[-1]
+    heads = ["points", "w/ depth %", *(f"<={p}% " for p in pcts), f">{top}% ", "median rel"]
+    lines = [f"tie points (track >= {result['min_track_length']}): {result['num_tie_points']} "
+             f"points, {result['num_observations']} observations, {result['num_views']} views "
+             f"scored, {len(result['skipped_views'])} without maps",
+             " " * 16 + "".join(f"{h:>11}" for h in heads)]
+    for name, s in result["overall"].items():
+        cells = [str(s["num_points"]), _pct(s["share_with_depth"]),
+                 *(_pct(s[f"within_{p}pct"]) for p in pcts), _pct(s[f"over_{top}pct"]),
+                 f"{s['median_rel_error']:.2e}"]
+        lines.append(f"{labels.get(name, name):16}" + "".join(f"{c:>11}" for c in cells))
+    names = list(result["overall"])
+    lines += ["", f"{'view':24}{'points':>8}"
+              + "".join(f"{labels.get(n, n) + ' <=' + top + '%':>24}" for n in names)
+              + f"{'kept by filter %':>18}"]
+    for entry in result["per_view"][:PRINTED_VIEWS]:
+        lines.append(f"{entry['name'][:23]:24}{entry['num_observed']:>8}"
+                     + "".join(f"{_pct(entry[n][f'within_{top}pct']):>24}" for n in names)
+                     + f"{_pct(entry['filtered_depth']['share_with_depth']):>18}")
+    if len(result["per_view"]) > PRINTED_VIEWS:
+        lines.append(f"... and {len(result['per_view']) - PRINTED_VIEWS} more views (in the JSON)")
+    return "\n".join(lines)

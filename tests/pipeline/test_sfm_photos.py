@@ -1,0 +1,138 @@
+"""A folder of photos as ``d2hc sfm`` reads it: EXIF (GPS, focal, camera, orientation), the
+files it sets aside with the reason (not a photo, corrupt, duplicate), and the warnings a user
+gets before SfM runs; and the georeferencing numerics on exact cases."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from pipeline.georef import (fit_ground_similarity, kilometre_offset, position_residuals,
+                             rotation_to_z, utm_crs)
+from pipeline.sfm.photos import camera_groups, scan_photos
+from pipeline.sfm.reconstruct import write_copies
+
+
+def _photo(path, size=(64, 48), gps=(30.5, -98.25, 320.0), model="Cam A", focal=4.5,
+           orientation=1, seed=0):
+    pixels = np.random.default_rng(seed).integers(0, 255, (size[1], size[0], 3), np.uint8)
+    image = Image.fromarray(pixels)
+    exif = image.getexif()
+    exif[0x010F], exif[0x0110], exif[0x0112] = "Maker", model, orientation
+    exif.get_ifd(0x8769)[0x920A] = focal
+    if gps is not None:
+        lat, lon, alt = gps
+        g = exif.get_ifd(0x8825)
+        g[1], g[2] = ("N" if lat >= 0 else "S"), (abs(lat), 0.0, 0.0)
+        g[3], g[4] = ("E" if lon >= 0 else "W"), (abs(lon), 0.0, 0.0)
+        g[5], g[6] = 0, alt
+    image.save(path, exif=exif.tobytes())
+    return path
+
+
+def test_exif_gps_focal_and_camera_are_read(tmp_path):
+    _photo(tmp_path / "a.jpg", gps=(30.25, -98.5, 317.5))
+    photo = scan_photos(tmp_path).photos[0]
+    assert (photo.lat_deg, photo.lon_deg, photo.alt_m) == pytest.approx((30.25, -98.5, 317.5))
+    assert (photo.make, photo.model, photo.focal_mm) == ("Maker", "Cam A", 4.5)
+    assert (photo.width, photo.height, photo.orientation) == (64, 48, 1)
+
+
+def test_bad_files_are_set_aside_with_the_reason(tmp_path):
+    _photo(tmp_path / "a.jpg", seed=1)
+    _photo(tmp_path / "b.jpg", seed=2)
+    (tmp_path / "copy_of_a.jpg").write_bytes((tmp_path / "a.jpg").read_bytes())
+    whole = (tmp_path / "b.jpg").read_bytes()
+    (tmp_path / "cut.jpg").write_bytes(whole[:len(whole) // 2])
+    (tmp_path / "notes.txt").write_text("flight log")
+    folder = scan_photos(tmp_path)
+    assert [p.name for p in folder.photos] == ["a.jpg", "b.jpg"]
+    assert "the same file as a.jpg" in folder.skipped["copy_of_a.jpg"]
+    assert "not a readable image" in folder.skipped["cut.jpg"]
+    assert "not a photo" in folder.skipped["notes.txt"]
+    assert len([w for w in folder.warnings() if "skipped" in w]) == 3
+
+
+def test_no_gps_no_exif_rotated_and_mixed_cameras_are_warned(tmp_path):
+    _photo(tmp_path / "a.jpg", gps=None, seed=1)
+    _photo(tmp_path / "b.jpg", gps=None, orientation=6, seed=2)
+    _photo(tmp_path / "c.jpg", gps=None, model="Cam B", seed=3)
+    Image.fromarray(np.zeros((48, 64, 3), np.uint8)).save(tmp_path / "d.jpg")   # no EXIF
+    folder = scan_photos(tmp_path)
+    text = "\n".join(folder.warnings())
+    assert "no photo has GPS" in text and "local frame" in text
+    assert "1 photos have no EXIF focal length" in text
+    assert "stored rotated" in text
+    assert "photos from 4 cameras" in text           # A, A rotated (48x64), B, no EXIF
+    rotated = next(p for p in folder.photos if p.name == "b.jpg")
+    assert (rotated.width, rotated.height) == (48, 64)
+    assert len(camera_groups(folder.photos)) == 4
+
+
+def test_copies_are_upright_downscaled_and_keep_gps(tmp_path):
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    _photo(photos / "r.jpg", size=(80, 40), orientation=6)
+    write_copies(scan_photos(photos), tmp_path / "images", max_size_px=40)
+    copy = scan_photos(tmp_path / "images").photos[0]
+    assert (copy.width, copy.height, copy.orientation) == (20, 40, 1)
+    assert copy.lat_deg == pytest.approx(30.5) and copy.focal_mm == 4.5
+
+
+def test_a_folder_without_photos_is_an_error(tmp_path):
+    (tmp_path / "readme.txt").write_text("x")
+    with pytest.raises(ValueError, match="no usable photos"):
+        scan_photos(tmp_path)
+
+
+def test_utm_zones_and_offsets():
+    assert utm_crs(-98.09, 30.17) == "EPSG:32614"
+    assert utm_crs(151.2, -33.8) == "EPSG:32756"
+    assert utm_crs(5.5, 60.5) == "EPSG:32632"           # southern Norway's 32V
+    assert kilometre_offset(np.array([[587619.0, 3338108.3, 317.0],
+                                      [586999.9, 3339000.0, 0.0]])).tolist() == \
+        [586000.0, 3338000.0, 0.0]
+
+
+def test_the_ground_similarity_recovers_a_known_one_despite_altitude_drift():
+    """Cameras on two flight lines, model = GPS moved by a known similarity; the GPS altitudes
+    drift by up to 30 m and one GPS fix is 80 m off: scale, heading and the horizontal
+    positions come back exactly, the outlier is found."""
+    rng = np.random.default_rng(0)
+    east = np.r_[np.zeros(8), np.full(8, 25.0)]
+    north = np.r_[np.arange(8) * 12.0, np.arange(8) * 12.0]
+    gps = np.stack([east + 500.0, north + 300.0, np.full(16, 350.0)], axis=1)
+    axis = np.array([0.3, -0.2, 1.0])
+    R_true = rotation_to_z(axis)                       # model up = R_true^T z
+    scale_true = 0.25
+    model = (gps - gps.mean(axis=0)) @ R_true / scale_true + rng.normal(0, 1e-9, gps.shape)
+    measured = gps.copy()
+    measured[:, 2] += np.linspace(0, 30, 16)          # barometric drift
+    measured[5, 0] += 80.0                             # a wild fix
+    up_model = R_true.T @ np.array([0.0, 0.0, 1.0])
+    scale, R, t, inliers = fit_ground_similarity(model, up_model, measured, threshold_m=5.0)
+    assert scale == pytest.approx(scale_true, rel=1e-6)    # gps = 0.25 R model + shift
+    assert inliers.sum() == 15 and not inliers[5]
+    fitted = scale * model @ R.T + t
+    keep = np.arange(16) != 5
+    np.testing.assert_allclose(fitted[keep, :2], gps[keep, :2], atol=1e-6)
+    assert np.ptp(fitted[:, 2]) < 1e-6                # flat flight stays flat
+    r = position_residuals(fitted[keep], gps[keep])
+    assert r["rms_horizontal_m"] < 1e-6 and r["ce90_m"] < 1e-6
+
+
+def test_copies_and_features_of_other_settings_are_not_reused(tmp_path):
+    from pipeline.sfm.reconstruct import SfmOptions, _start_afresh_if_settings_changed
+
+    (tmp_path / "images").mkdir()
+    (tmp_path / "images" / "a.jpg").write_bytes(b"x")
+    (tmp_path / "database.db").write_bytes(b"x")
+    _start_afresh_if_settings_changed(tmp_path, SfmOptions(max_size_px=800))   # unknown: redo
+    assert not (tmp_path / "images").exists() and not (tmp_path / "database.db").exists()
+    (tmp_path / "images").mkdir()
+    (tmp_path / "database.db").write_bytes(b"x")
+    _start_afresh_if_settings_changed(tmp_path, SfmOptions(max_size_px=800, matcher="sequential"))
+    assert (tmp_path / "database.db").exists()                 # matching settings: kept
+    _start_afresh_if_settings_changed(tmp_path, SfmOptions(max_size_px=1600))
+    assert not (tmp_path / "database.db").exists()
