@@ -28,11 +28,15 @@ $(STAMP): pyproject.toml
 	$(QUIET_BUILD) $(PY) -m pip install -q -e '.[test]'
 	@touch $(STAMP)
 
+# The suite runs in TEST_WORKERS processes (pytest-xdist), a test file per process at a time:
+# many tests wait on worker processes and clusters, so 3 keep 2 cores busy
+TEST_WORKERS ?= 3
+
 test: $(STAMP)
-	$(PY) -m pytest -q tests
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile tests
 
 test-all: $(STAMP)
-	$(PY) -m pytest -q -m '' tests
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile -m '' tests
 
 demo: $(STAMP)
 	$(PY) -m pipeline.demo $(DEMO_OUT)

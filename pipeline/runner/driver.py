@@ -159,6 +159,17 @@ def scene_size(scene: Scene) -> tuple[int, int]:
     return next(iter(sizes))
 
 
+def resolved_config(config: RunConfig, scene: Scene, log_choices: bool = False) -> RunConfig:
+    """``config`` as a run of ``scene`` records and fingerprints it: ``scene.max_size_px: auto``
+    replaced by the size it chose, ``scene.crs`` from a georeferenced workspace."""
+    config = _with_scene_crs(config, scene)
+    sizing = describe_sizing(config.scene.max_size_px, scene)   # None unless "auto"
+    if sizing and log_choices:
+        log.info("%s", sizing)
+    return replace(config, scene=replace(
+        config.scene, max_size_px=resolve_max_size(config.scene.max_size_px, scene)))
+
+
 def _with_scene_crs(config: RunConfig, scene: Scene) -> RunConfig:
     """``config`` with ``scene.crs`` from the scene's files (a georeferenced ``d2hc sfm``
     workspace) when the config sets none; ValueError when the two name different CRSs."""
@@ -234,7 +245,7 @@ def prepare_run(scene_path: str | os.PathLike, out: str | os.PathLike, config: R
         if len(scene) == 0:
             raise ValueError(f"scene {scene_path} has no views")
         height, width = scene_size(scene)
-        config = _with_scene_crs(config, scene)
+        config = resolved_config(config, scene, log_choices=True)
         if config.scene.crs is not None:
             check_scene_in_crs(scene.to_file_coordinates(
                 np.stack([v.center_world for v in scene.views])), config.scene.crs)
@@ -242,11 +253,6 @@ def prepare_run(scene_path: str | os.PathLike, out: str | os.PathLike, config: R
         if created:
             shutil.rmtree(out, ignore_errors=True)
         raise
-    sizing = describe_sizing(config.scene.max_size_px, scene)   # None unless "auto"
-    if sizing:
-        log.info("%s", sizing)
-    config = replace(config, scene=replace(   # "auto" recorded (and fingerprinted) as resolved
-        config.scene, max_size_px=resolve_max_size(config.scene.max_size_px, scene)))
     warn_if_short_of_space(out, run_bytes_estimate(len(scene), height, width) - folder_bytes(out),
                            log)
     checkpoint = checkpoint_fingerprint(config)

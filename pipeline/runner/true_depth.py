@@ -10,7 +10,8 @@ import numpy as np
 from configs.loader import to_dict
 from pipeline.config import RunConfig
 from pipeline.image_io import read_depth_gt
-from pipeline.runner.driver import checkpoint_fingerprint, fingerprints, scene_size
+from pipeline.runner.driver import (checkpoint_fingerprint, fingerprints, resolved_config,
+                                    scene_size)
 from pipeline.scene import Scene
 from pipeline.store import RunStore
 
@@ -25,6 +26,7 @@ def seed_true_depth(scene: Scene, out: str | os.PathLike, config: RunConfig) -> 
     if missing:
         raise ValueError(f"scene {scene.root}: view {missing[0]} has no ground-truth depth map "
                          f"({len(missing)} views lack one)")
+    config = resolved_config(config, scene)     # as run_pipeline will fingerprint it
     store = RunStore.create_or_open(out, len(scene), height, width,
                                     fingerprints(scene, config, checkpoint_fingerprint(config)),
                                     to_dict(config))

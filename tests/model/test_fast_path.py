@@ -43,11 +43,13 @@ def _estimate(engine, batch, hyp):
 
 
 def test_fast_path_agrees_with_float32_within_one_depth_step(survey_view):
+    """This machine's fast path (``auto``, compiled): bf16 where the CPU has AMX / AVX-512-bf16,
+    compiled float32 elsewhere (an AVX2 CPU emulates bf16: slower than float32)."""
     batch, hyp = survey_view
     reference = _estimate(SweepEngine(load_model(DEFAULT_WEIGHTS)[0]), batch, hyp)
-    engine = SweepEngine(load_model(DEFAULT_WEIGHTS)[0], "bf16", compile=True)
+    engine = SweepEngine(load_model(DEFAULT_WEIGHTS)[0], "auto", compile=True)
     fast = _estimate(engine, batch, hyp)
-    assert engine.compiled and engine.dtype == torch.bfloat16
+    assert engine.compiled and engine.dtype == resolve_precision("auto", torch.device("cpu"))
     steps = torch.diff(hyp[0].double())
     index = torch.searchsorted(hyp[0].double(), reference.depth[0].double()).clamp(1, len(steps))
     off = (fast.depth[0].double() - reference.depth[0].double()).abs()

@@ -158,7 +158,7 @@ def test_tls_without_certificates_or_with_the_wrong_ca_is_refused(tls_cluster, r
 # --- a scheduler that dies mid-run ----------------------------------------------------------
 def test_a_scheduler_that_dies_mid_run_stops_it_resumably(run_scene, tmp_path):
     out = tmp_path / "out"
-    slow = ["model.depth.num_depths=384", "cluster.infer_views_per_task=1"]
+    slow = ["model.depth.num_depths=192", "cluster.infer_views_per_task=1"]
     with dask_cluster(tmp_path) as (address, scheduler):
         run = subprocess.Popen([sys.executable, "-m", "pipeline.cli", "run", str(run_scene[0]),
                                 str(out), "--scheduler", address, "--no-progress",

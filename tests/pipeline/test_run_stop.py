@@ -65,6 +65,7 @@ def test_sigterm_stops_the_run_resumably(run_scene, reference_run, tmp_path, cap
     assert run_status(out).state == "stopped"
 
     capsys.readouterr()
-    assert main(["run", str(run_scene[0]), str(out), "--no-progress", *run_args()]) == 0
+    assert main(["run", str(run_scene[0]), str(out), "--no-progress", "--scheduler",
+                 "synchronous", *run_args()]) == 0
     assert (out / "merged.ply").read_bytes() == (reference_run[0] / "merged.ply").read_bytes()
     assert json.loads((out / "run.json").read_text())["state"] == "complete"
