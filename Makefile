@@ -28,9 +28,10 @@ $(STAMP): pyproject.toml
 	$(QUIET_BUILD) $(PY) -m pip install -q -e '.[test]'
 	@touch $(STAMP)
 
-# The suite runs in TEST_WORKERS processes (pytest-xdist), a test file per process at a time:
-# many tests wait on worker processes and clusters, so 3 keep 2 cores busy
-TEST_WORKERS ?= 3
+# The suite runs in TEST_WORKERS processes (pytest-xdist), a test file per process at a time.
+# On 2 AVX2 cores from a cold compile cache the tests took 9.1 min with 2, 11.7 min with 3
+# (the tests' own clusters then fight for the cores) and 12.9 min in one process.
+TEST_WORKERS ?= 2
 
 test: $(STAMP)
 	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile tests
