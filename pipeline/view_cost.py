@@ -13,9 +13,9 @@ sizes, with the torch threads a task of the run gets here:
 - time: at ``TIME_PROBE_PX`` (by device: a GPU is only busy at larger sizes), the part paid
   once per view (network: features of every view) and one depth step, so
   ``seconds(W, H, D) = (t_view + D * t_step) * (W * H) / (w * h)``. The network's compiled
-  step (``model.compile``, the default) is about ``COMPILED_SPEEDUP_CPU`` times faster on CPUs
-  (``bench/speed.py``, 384x288 and 768x576); on CUDA its speed-up is not measured, and the
-  estimate is the eager one.
+  step (``model.compile``, the default) is ``COMPILED_SPEEDUP_CPU`` times faster on CPUs (5x
+  with bf16, 1.1x in fp32); on CUDA its speed-up is not measured, and the estimate is the eager
+  one.
 Sizes are (width, height) in pixels; times are seconds of one task (one view at a time).
 """
 
@@ -33,9 +33,12 @@ from pipeline.tensor_memory import peak_memory
 
 MEMORY_PROBE_PX = (64, 48)
 TIME_PROBE_PX = {"cpu": (128, 96), "cuda": (512, 384)}
-COMPILED_SPEEDUP_CPU = 5.0
-"""Eager fp32 over compiled seconds per view on CPUs: 4.9x at 384x288, 5.4x at 768x576
-(``bench/speed.py``, README "Fast inference")."""
+COMPILED_SPEEDUP_CPU = {"bf16": 5.0, "fp32": 1.1}
+"""Eager fp32 over compiled seconds per view on CPUs, by the precision ``auto`` resolves to:
+with bf16 (AMX / AVX-512-bf16) 4.9x at 384x288 and 5.4x at 768x576 (``bench/speed.py``, README
+"Fast inference"); compiled fp32 (an AVX2 CPU) about 1.1x (caliterra at 768x572, D=128, one
+thread per worker on a 2-core AMD EPYC: eager estimate 413 s, compiled views 387-392 s after
+each worker's first, 435-461 s with compiling)."""
 _PROBE_DEPTH_RANGE = (2.0, 6.0)     # scene units, in front of every synthetic camera
 
 
@@ -83,10 +86,18 @@ def measure_view_cost(model: ModelSection, width: int, height: int, num_views: i
             torch.cuda.empty_cache()
     eager_s = (t_view + num_depths * t_step) * width * height / (probe[0] * probe[1])
     compiled = model.estimator == "network" and model.compile and device.type == "cpu"
+    speedup = COMPILED_SPEEDUP_CPU[compiled_precision(model.precision, device)]
     per_px = memory["peak_bytes"] / (memory_px[0] * memory_px[1])
     return ViewCost(model.estimator, width, height, num_views, num_depths, device.type, threads,
-                    probe, eager_s, eager_s / COMPILED_SPEEDUP_CPU if compiled else None,
+                    probe, eager_s, eager_s / speedup if compiled else None,
                     int(timer.weight_bytes + per_px * width * height))
+
+
+def compiled_precision(precision: str, device: torch.device) -> str:
+    """``bf16`` or ``fp32``: what the compiled step of ``precision`` runs in on ``device``."""
+    from model.precision import resolve_precision
+
+    return "bf16" if resolve_precision(precision, device) == torch.bfloat16 else "fp32"
 
 
 def _synthetic_views(num_views: int, width: int, height: int, device: torch.device):
@@ -204,7 +215,7 @@ def describe_view_cost(cost: ViewCost) -> str:
         speed = f"about {_seconds(cost.eager_s)} per view ({cost.estimator}, eager)"
     else:
         speed = (f"about {_seconds(cost.compiled_s)} per view ({cost.estimator} compiled, "
-                 f"~{COMPILED_SPEEDUP_CPU:g}x the eager {_seconds(cost.eager_s)})")
+                 f"~{cost.eager_s / cost.compiled_s:.0f}x the eager {_seconds(cost.eager_s)})")
     threads = f"{cost.threads} torch thread{'s' if cost.threads != 1 else ''}"
     return (f"estimate: {speed}, at most {cost.peak_bytes / 1e9:.2f} GB of tensors, at "
             f"{cost.width}x{cost.height}, D={cost.num_depths}, {cost.num_views} views, on "

@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from model.hypotheses import DepthSampling
+from model.precision import resolve_precision
 from pipeline.config import load_run_config
 from pipeline.tensor_memory import peak_memory
 from pipeline.view_cost import (TIME_PROBE_PX, _NetworkProbe, _synthetic_views,
@@ -59,7 +60,9 @@ def test_network_estimate_matches_an_eager_sweep_and_scales_for_compiling():
     finally:
         torch.set_num_threads(previous)
     assert 0.5 < cost.eager_s / seconds < 2.0
-    assert cost.compiled_s == pytest.approx(cost.eager_s / 5.0)   # model.compile: true
+    # model.compile: true; 5x with bf16 (AMX), 1.1x in compiled fp32 (AVX2)
+    speedup = 5.0 if resolve_precision("auto", torch.device("cpu")) == torch.bfloat16 else 1.1
+    assert cost.compiled_s == pytest.approx(cost.eager_s / speedup)
     assert cost.peak_bytes > probe.weight_bytes
     line = describe_view_cost(cost)
     assert line.startswith("estimate: about ") and "per view (network compiled" in line
