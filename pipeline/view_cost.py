@@ -215,7 +215,7 @@ def describe_view_cost(cost: ViewCost) -> str:
         speed = f"about {_seconds(cost.eager_s)} per view ({cost.estimator}, eager)"
     else:
         speed = (f"about {_seconds(cost.compiled_s)} per view ({cost.estimator} compiled, "
-                 f"~{cost.eager_s / cost.compiled_s:.0f}x the eager {_seconds(cost.eager_s)})")
+                 f"~{cost.eager_s / cost.compiled_s:.2g}x the eager {_seconds(cost.eager_s)})")
     threads = f"{cost.threads} torch thread{'s' if cost.threads != 1 else ''}"
     return (f"estimate: {speed}, at most {cost.peak_bytes / 1e9:.2f} GB of tensors, at "
             f"{cost.width}x{cost.height}, D={cost.num_depths}, {cost.num_views} views, on "
