@@ -137,9 +137,9 @@ def fit_ground_similarity(centres_model: np.ndarray, up_model: np.ndarray, gps: 
     if n < 2:
         raise ValueError(f"need 2 or more cameras with GPS to georeference, got {n}")
 
+    m, gg = c[:, 0] + 1j * c[:, 1], g[:, 0] + 1j * g[:, 1]   # horizontal positions, complex
+
     def residuals(a: complex, inliers: np.ndarray) -> np.ndarray:
-        m = c[:, 0] + 1j * c[:, 1]
-        gg = g[:, 0] + 1j * g[:, 1]
         b = (gg[inliers] - a * m[inliers]).mean()
         return np.abs(gg - (a * m + b))
 
@@ -147,10 +147,10 @@ def fit_ground_similarity(centres_model: np.ndarray, up_model: np.ndarray, gps: 
     best = np.zeros(n, dtype=bool)
     pairs = rng.integers(0, n, size=(trials, 2))
     for i, j in pairs[pairs[:, 0] != pairs[:, 1]]:
-        dm = complex(c[j, 0] - c[i, 0], c[j, 1] - c[i, 1])
+        dm = m[j] - m[i]
         if abs(dm) < 1e-12:
             continue
-        a = complex(g[j, 0] - g[i, 0], g[j, 1] - g[i, 1]) / dm
+        a = (gg[j] - gg[i]) / dm
         sample = np.zeros(n, dtype=bool)
         sample[[i, j]] = True
         inliers = residuals(a, sample) <= threshold_m

@@ -163,8 +163,7 @@ def _colormap(name: str, n: int | None = None):
     return cmap.resampled(n) if n is not None else cmap
 
 
-def camera_map(model_xy: "np.ndarray", gps_xy: "np.ndarray | None", labels: Sequence[str],
-               unit: str) -> bytes:
+def camera_map(model_xy: np.ndarray, gps_xy: np.ndarray | None, unit: str) -> bytes:
     """The camera centres seen from above (X east, Y north), with the GPS positions beside
     them and a line from each centre to its GPS position when there are GPS positions."""
     fig = Figure(figsize=(6.0, 5.0), layout="constrained")

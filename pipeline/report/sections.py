@@ -459,24 +459,21 @@ def sfm_section(run: RunFolder, images: Images) -> Markup:
 
 
 def _camera_map(workspace: Path, georef: dict | None) -> bytes:
-    from pipeline.georef import lonlat_to_crs
+    """The camera map from the positions ``d2hc sfm`` recorded (model coordinates, less the
+    offset); the model's camera centres when the workspace has no georeference."""
+    positions = (georef or {}).get("positions_m")
+    if positions:
+        names = sorted(positions)
+        centres = np.array([positions[n]["camera"] for n in names])[:, :2]
+        gps = np.array([positions[n]["gps"] for n in names])[:, :2]
+        return figures.camera_map(centres, gps, "m, less the offset")
     from pipeline.pycolmap_import import pycolmap
-    from pipeline.sfm.photos import scan_photos
-    from pipeline.sfm.workspace import IMAGES_DIR, MODEL_DIR
+    from pipeline.sfm.workspace import MODEL_DIR
 
     rec = pycolmap.Reconstruction(str(workspace / MODEL_DIR))
     images = sorted((img for img in rec.images.values() if img.has_pose), key=lambda i: i.name)
     centres = np.array([img.projection_center() for img in images])[:, :2]
-    gps = None
-    if georef:
-        photos = {p.name: p for p in scan_photos(workspace / IMAGES_DIR).photos}
-        found = [photos.get(img.name) for img in images]
-        if all(p is not None and p.has_gps for p in found):
-            gps = lonlat_to_crs([p.lon_deg for p in found], [p.lat_deg for p in found],
-                                [p.alt_m or 0.0 for p in found], georef["crs"])[:, :2] \
-                - np.asarray(georef["offset_m"][:2])
-    unit = "m, less the offset" if georef else "model units"
-    return figures.camera_map(centres, gps, [img.name for img in images], unit)
+    return figures.camera_map(centres, None, "model units")
 
 
 def failures_section(run: RunFolder, images: Images) -> Markup:

@@ -234,6 +234,8 @@ def georeference(rec: "pycolmap.Reconstruction", photos: PhotoFolder,
     residuals["inliers"] = int(inliers.sum())
     record = {"crs": crs, "offset_m": offset.tolist(), "scale": float(scale),
               "gps_residuals": residuals,
+              "positions_m": {img.name: {"camera": c.tolist(), "gps": g.tolist()}
+                              for (img, _), c, g in zip(located, centres, gps - offset)},
               "per_photo_m": {img.name: float(np.hypot(*(c - g)[:2]))
                               for (img, _), c, g in zip(located, centres, gps - offset)}}
     warnings = []
