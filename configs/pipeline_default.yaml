@@ -77,6 +77,20 @@ model:
     confidence_max_steps: 8
     # none (winner-take-all depth) or parabola (sub-plane depth from the scores around the winner).
     refinement: none
+  # Network: single (the paper's one sweep at the input size), coarse_to_fine (the sweep on
+  # the views halved, then a narrow pass at the input size), or auto: coarse_to_fine for views
+  # whose longest side is at least 2 x coarse_to_fine.coarse_size_px (768x576 and up).
+  passes: auto
+  coarse_to_fine:
+    # Depths the narrow pass tests per pixel around the upsampled coarse depth,
+    num_hypotheses: 8
+    # spaced this share of the coarse sweep's step in inverse depth (the weights are trained
+    # for 8 at 0.5).
+    step_ratio: 0.5
+    # The coarse sweep runs on the views halved as often as their longest side stays >= this.
+    coarse_size_px: 384
+  # Weights of the narrow pass; null = model/weights/d2hc_aerial_narrow.pt.
+  narrow_checkpoint: null
 
 filter:
   # Multi-view consistency check: dynamic (the paper), levels (the authors' code) or fixed.

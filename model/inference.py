@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import torch
 
+from model.narrow import NarrowSampling, halve_views, inverse_depth_step, upsample_depth
 from model.network import DHRMVSNet
 from model.precision import resolve_precision
 from model.streaming import ParabolaRefiner, StreamingArgmax
@@ -148,7 +149,8 @@ class SweepEngine:
     def estimate(self, images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor,
                  depth_hypotheses: torch.Tensor, prob_radius: int = 0, refinement: str = "none"
                  ) -> DepthEstimate:
-        """Step through ``depth_hypotheses`` (B, D) keeping only LSTM state and a running arg-max.
+        """Step through ``depth_hypotheses`` keeping only LSTM state and a running arg-max:
+        (B, D) fronto-parallel planes, or (B, D, H, W) depths per pixel (the narrow pass).
 
         Peak memory is independent of D. Inputs as ``DHRMVSNet.forward``. ``prob_radius`` r: the
         probability is the softmax mass of the winner and the r hypotheses on each side of it
@@ -172,12 +174,78 @@ class SweepEngine:
         winner = StreamingArgmax(prob_radius, refinement == "local_mean")
         refiner = ParabolaRefiner() if refinement == "parabola" else None
         for i in range(depth_hypotheses.shape[1]):
-            logit, states = self.step(context, depth_hypotheses[:, i], states)
-            self.track(winner, refiner, logit, depth_hypotheses[:, i], i)
+            depth = depth_hypotheses[:, i].contiguous()   # per pixel: one compiled layout
+            logit, states = self.step(context, depth, states)
+            self.track(winner, refiner, logit, depth, i)
         depth, prob = winner.result()
         if refiner is not None:
             depth = refiner.refine(winner.best_index, depth_hypotheses).to(depth.dtype)
         return DepthEstimate(depth=depth, prob=prob)
+
+
+class CoarseToFineEngine:
+    """Two passes (beyond the paper): the full recurrent sweep on the views halved ``levels``
+    times, then a narrow pass at the input size through ``narrow.num_hypotheses`` depths per
+    pixel around the upsampled coarse depth, by its own network (``fine``; trained for that
+    spacing). At 768x576 with one level, the coarse sweep runs at 384x288, the size the network
+    is trained at, and each of its steps costs a quarter of a full-size one.
+
+    The depth is the narrow pass's (parabola-refined when ``refinement`` is parabola); the
+    probability is the coarse sweep's, upsampled: it says how sure the whole sweep was, where
+    the narrow pass's softmax only ranks its few close depths.
+    """
+
+    def __init__(self, coarse: SweepEngine, fine: SweepEngine, narrow: NarrowSampling,
+                 levels: int = 1):
+        if levels < 1:
+            raise ValueError(f"CoarseToFineEngine: levels must be >= 1, got {levels}")
+        self.coarse, self.fine, self.narrow, self.levels = coarse, fine, narrow, levels
+
+    @property
+    def compiled(self) -> bool:
+        return self.coarse.compiled and self.fine.compiled
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.coarse.dtype
+
+    def coarse_views(self, images: torch.Tensor, K: torch.Tensor
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The views the coarse sweep sees: ``halve_views`` applied ``levels`` times."""
+        for _ in range(self.levels):
+            images, K = halve_views(images, K)
+        return images, K
+
+    def estimate(self, images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor,
+                 depth_hypotheses: torch.Tensor, prob_radius: int = 0, refinement: str = "none"
+                 ) -> DepthEstimate:
+        """Inputs as ``SweepEngine.estimate``, with ``depth_hypotheses`` (B, D) the coarse
+        sweep's planes; H and W multiples of 4 (the coarse sweep sees the views padded to
+        multiples of 4 * 2**levels). Depth and probability (B, H, W)."""
+        H, W = images.shape[-2:]
+        small, small_K = self.coarse_views(pad_to_multiple(images, 4 * 2 ** self.levels), K)
+        coarse = self.coarse.estimate(small, small_K, cam_from_world, depth_hypotheses,
+                                      prob_radius, refinement)
+        Hp, Wp = small.shape[-2] * 2 ** self.levels, small.shape[-1] * 2 ** self.levels
+        centre = upsample_depth(coarse.depth.float(), Hp, Wp)[:, :H, :W]
+        narrow = self.narrow.hypotheses(centre, inverse_depth_step(depth_hypotheses))
+        fine = self.fine.estimate(images, K, cam_from_world, narrow, 0,
+                                  "parabola" if refinement == "parabola" else "none")
+        prob = torch.nn.functional.interpolate(coarse.prob[:, None].float(), size=(Hp, Wp),
+                                               mode="bilinear", align_corners=False)[:, 0, :H, :W]
+        return DepthEstimate(depth=fine.depth, prob=prob.contiguous())
+
+
+def pad_to_multiple(images: torch.Tensor, multiple: int) -> torch.Tensor:
+    """Images (..., H, W) padded at the bottom and right, by repeating the last row and column,
+    to multiples of ``multiple`` (the coarse sweep halves them; K is unchanged by such padding)."""
+    H, W = images.shape[-2:]
+    pad_h, pad_w = -H % multiple, -W % multiple
+    if not (pad_h or pad_w):
+        return images
+    flat = images.reshape(-1, *images.shape[-3:])
+    padded = torch.nn.functional.pad(flat, (0, pad_w, 0, pad_h), mode="replicate")
+    return padded.view(*images.shape[:-2], H + pad_h, W + pad_w)
 
 
 def _bilinear_taps(warper, depth):

@@ -6,6 +6,7 @@ import torch
 import torch.nn.functional as F
 
 from model.hypotheses import DepthSampling
+from model.narrow import NarrowSampling
 
 
 def depth_classification_loss(logits: torch.Tensor, gt_depth: torch.Tensor,
@@ -20,6 +21,11 @@ def depth_classification_loss(logits: torch.Tensor, gt_depth: torch.Tensor,
     if logits.shape[1] != sampling.num_depths:
         raise ValueError(f"logits have {logits.shape[1]} depths, sampling has {sampling.num_depths}")
     index, valid = sampling.bin_index(gt_depth, depth_min, depth_max)
+    return _cross_entropy(logits, index, valid)
+
+
+def _cross_entropy(logits: torch.Tensor, index: torch.Tensor, valid: torch.Tensor
+                   ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     log_prob = F.log_softmax(logits.float(), dim=1)
     nll = -log_prob.gather(1, index[:, None])[:, 0]
     count = valid.sum()
@@ -29,3 +35,15 @@ def depth_classification_loss(logits: torch.Tensor, gt_depth: torch.Tensor,
         stats = {"valid_share": valid.float().mean(),
                  "bin_accuracy": correct.sum() / count.clamp(min=1)}
     return loss, stats
+
+
+def narrow_classification_loss(logits: torch.Tensor, gt_depth: torch.Tensor,
+                               hypotheses: torch.Tensor, sampling: NarrowSampling
+                               ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """``depth_classification_loss`` for per-pixel hypotheses (B, K, H, W) (the narrow pass):
+    the ground truth's bin is its nearest hypothesis; pixels whose ground truth lies outside
+    their window (the coarse sweep missed it by more) carry no loss."""
+    if logits.shape != hypotheses.shape:
+        raise ValueError(f"logits {tuple(logits.shape)} and hypotheses {tuple(hypotheses.shape)} differ")
+    index, valid = sampling.bin_index(gt_depth, hypotheses)
+    return _cross_entropy(logits, index, valid)

@@ -116,17 +116,19 @@ class ParabolaRefiner:
 
     def refine(self, best_index: torch.Tensor, depth_hypotheses: torch.Tensor) -> torch.Tensor:
         """Depth (B, H, W) at the vertex of the parabola, within half a step of the winner;
-        the winner's own depth where a neighbour is missing (first or last hypothesis)."""
+        the winner's own depth where a neighbour is missing (first or last hypothesis).
+        ``depth_hypotheses``: (B, D) planes, or (B, D, H, W) depths per pixel."""
         curvature = self.left - 2 * self.centre + self.right
         ok = torch.isfinite(curvature) & (curvature < 0)
         safe = torch.where(ok, curvature, torch.full_like(curvature, -1.0))
         offset = torch.where(ok, (self.left - self.right) / (2 * safe),
                              torch.zeros_like(curvature)).clamp(-0.5, 0.5)
-        B, D = depth_hypotheses.shape
-        hyp = depth_hypotheses.to(offset.dtype)
+        B, D = depth_hypotheses.shape[:2]
+        hyp = depth_hypotheses.to(offset.dtype).reshape(B, D, -1)   # (B, D, 1) or (B, D, H W)
 
         def at(index):
-            return hyp.gather(1, index.clamp(0, D - 1).reshape(B, -1)).view_as(offset)
+            index = index.clamp(0, D - 1).reshape(B, 1, -1)
+            return hyp.expand(-1, -1, index.shape[-1]).gather(1, index).view_as(offset)
 
         centre = at(best_index)
         toward = torch.where(offset >= 0, at(best_index + 1), at(best_index - 1))

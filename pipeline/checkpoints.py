@@ -26,6 +26,8 @@ from pipeline.io.atomic import atomic_write
 FORMAT = "d2hc-checkpoint"
 VERSION = 1
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent.parent / "model" / "weights" / "d2hc_aerial.pt"
+DEFAULT_NARROW_WEIGHTS = DEFAULT_WEIGHTS.with_name("d2hc_aerial_narrow.pt")
+"""The coarse-to-fine sweep's narrow pass (``configs/train_narrow.yaml``)."""
 
 
 def save_checkpoint(path: str | os.PathLike, net: DHRMVSNet, metadata: dict | None = None,

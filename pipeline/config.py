@@ -4,7 +4,8 @@ Sections map onto stages; ``STAGE_SECTIONS`` says which sections each stage's fi
 the run store (``pipeline.store.STAGES``) covers, so changing a value refuses to resume a run
 whose results it would change:
 
-    config/infer   scene (less scene.crs), model (less model.checkpoint, model.device,
+    config/infer   scene (less scene.crs), model (less model.checkpoint,
+                   model.narrow_checkpoint, model.device,
                    model.torch_threads, model.precision, model.compile: the checkpoint's bytes
                    have their own fingerprint; device, threads, precision and compilation
                    change depth only within the fast path's tested bounds; less
@@ -31,6 +32,7 @@ from typing import Literal
 from fusion.consistency import FilterConfig
 from fusion.ortho import OrthoConfig
 from model.hypotheses import DepthSampling
+from model.narrow import NarrowSampling
 from model.inference import REFINEMENTS
 from model.precision import Precision
 from model.planesweep import PlaneSweepConfig
@@ -89,6 +91,31 @@ def crs_wkt(crs: str) -> str:
 
 
 @dataclass(frozen=True)
+class CoarseToFineSection(NarrowSampling):
+    """The coarse-to-fine sweep (``model.inference.CoarseToFineEngine``): the narrow pass's
+    ``num_hypotheses`` and ``step_ratio`` (``model.narrow.NarrowSampling``), and how far the
+    views are halved for the coarse sweep."""
+
+    coarse_size_px: int = 384
+    """The coarse sweep runs on the views halved as often as their longest side stays at least
+    this (once at 768 px; the size the network is trained at)."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.coarse_size_px < 32:
+            raise ValueError(f"model.coarse_to_fine.coarse_size_px must be >= 32, got "
+                             f"{self.coarse_size_px}")
+
+    def levels(self, width: int, height: int) -> int:
+        """Halvings of a width x height view for the coarse sweep (0: too small for two passes)."""
+        longest, count = max(width, height), 0
+        while longest // 2 >= self.coarse_size_px:
+            longest //= 2
+            count += 1
+        return count
+
+
+@dataclass(frozen=True)
 class ModelSection:
     """Which depth estimator runs and how."""
 
@@ -120,6 +147,14 @@ class ModelSection:
     """torch intra-op threads per process; 0 = all cores (inside Dask: cores per worker)."""
     planesweep: PlaneSweepConfig = field(default_factory=PlaneSweepConfig)
     """Settings of the plane-sweep estimator (used when estimator = planesweep)."""
+    passes: Literal["auto", "single", "coarse_to_fine"] = "auto"
+    """Network: single (the paper: one sweep at the input size), coarse_to_fine (the sweep on
+    the views halved, then a narrow pass at the input size; ``coarse_to_fine``), or auto:
+    coarse_to_fine for views whose longest side is at least 2 x coarse_to_fine.coarse_size_px."""
+    coarse_to_fine: CoarseToFineSection = field(default_factory=lambda: CoarseToFineSection())
+    """How the two passes are sized."""
+    narrow_checkpoint: str | None = None
+    """Weights of the narrow pass; None = the shipped model/weights/d2hc_aerial_narrow.pt."""
 
     def __post_init__(self) -> None:
         if self.num_source_views < 1:
@@ -393,7 +428,8 @@ STAGE_SECTIONS = {
 }
 # How a stage runs, not what it computes (precision and compilation move depth only within the
 # fast path's tested bounds): left out of its fingerprint.
-_UNFINGERPRINTED = {"model": ("checkpoint", "device", "torch_threads", "precision", "compile"),
+_UNFINGERPRINTED = {"model": ("checkpoint", "narrow_checkpoint", "device", "torch_threads",
+                              "precision", "compile"),
                     "scene": ("crs",)}
 # Fields a later stage's fingerprint covers although their section belongs to another: the CRS
 # sets the ground frame (view bounds are recorded in it); the DSM cell sets the tile edges.

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from model.hypotheses import DepthSampling
-from pipeline.checkpoints import DEFAULT_WEIGHTS, load_model
+from pipeline.checkpoints import DEFAULT_NARROW_WEIGHTS, DEFAULT_WEIGHTS, load_model
 from pipeline.config import ModelSection
 from pipeline.image_io import read_image
 from pipeline.runtime import tune_malloc
@@ -43,6 +43,44 @@ def checkpoint_path(config: ModelSection) -> Path:
         where = "model.checkpoint" if config.checkpoint else "the shipped weights"
         raise FileNotFoundError(f"{where}: checkpoint {path} does not exist")
     return path
+
+
+def narrow_checkpoint_path(config: ModelSection) -> Path:
+    """The narrow pass's weights file a config points to (the shipped one when unset)."""
+    path = Path(config.narrow_checkpoint) if config.narrow_checkpoint else DEFAULT_NARROW_WEIGHTS
+    if not path.is_file():
+        where = "model.narrow_checkpoint" if config.narrow_checkpoint else "the shipped narrow-pass weights"
+        raise FileNotFoundError(f"{where}: checkpoint {path} does not exist")
+    return path
+
+
+def coarse_levels(config: ModelSection, width: int, height: int) -> int:
+    """How often a width x height view is halved for the coarse sweep of the coarse-to-fine
+    network; 0 = a single sweep at the input size (``model.passes`` single, the plane sweep, or
+    auto on views under 2 x ``coarse_to_fine.coarse_size_px``). coarse_to_fine halves at least
+    once."""
+    if config.estimator != "network" or config.passes == "single":
+        return 0
+    if config.passes == "auto" and config.narrow_checkpoint is None \
+            and not DEFAULT_NARROW_WEIGHTS.is_file():
+        return 0    # no narrow-pass weights shipped (yet): the single sweep
+    levels = config.coarse_to_fine.levels(width, height)
+    return max(levels, 1) if config.passes == "coarse_to_fine" else levels
+
+
+def coarse_cameras(K: np.ndarray, levels: int) -> np.ndarray:
+    """K (..., 3, 3) of views halved ``levels`` times (``model.narrow.halve_views``)."""
+    K = np.array(K, dtype=np.float64, copy=True)
+    for _ in range(levels):
+        K[..., :2, :] *= 0.5
+        K[..., :2, 2] -= 0.25
+    return K
+
+
+def coarse_size(width: int, height: int, levels: int) -> tuple[int, int]:
+    """Size of the views the coarse sweep sees (padded to multiples of 4 * 2**levels, halved)."""
+    multiple = 4 * 2 ** levels
+    return (-(-width // multiple) * multiple >> levels, -(-height // multiple) * multiple >> levels)
 
 
 def resolve_estimator(config: ModelSection) -> ModelSection:
@@ -94,10 +132,13 @@ def view_batch(scene: Scene, index: int, num_source_views: int, device: torch.de
                      torch.tensor([ref.depth_max], dtype=torch.float64, device=device))
 
 
-def view_sampling(sampling: DepthSampling, batch: ViewBatch) -> DepthSampling:
-    """``sampling`` with D resolved for this view when it is "auto" (``DepthSampling.for_view``)."""
+def view_sampling(sampling: DepthSampling, batch: ViewBatch, levels: int = 0) -> DepthSampling:
+    """``sampling`` with D resolved for this view when it is "auto" (``DepthSampling.for_view``),
+    at the size its sweep runs at (halved ``levels`` times for a coarse sweep)."""
     height, width = batch.images.shape[-2:]
-    resolved = sampling.for_view(batch.K[0].cpu().numpy(), batch.cam_from_world[0].cpu().numpy(),
+    width, height = coarse_size(width, height, levels) if levels else (width, height)
+    resolved = sampling.for_view(coarse_cameras(batch.K[0].cpu().numpy(), levels),
+                                 batch.cam_from_world[0].cpu().numpy(),
                                  float(batch.depth_min[0]), float(batch.depth_max[0]), width,
                                  height)
     if sampling.is_auto:
@@ -112,22 +153,33 @@ def scene_view_sampling(scene: Scene, index: int, config: ModelSection) -> Depth
     view = scene.views[index]
     if view.depth_min is None or view.depth_max is None:
         raise ValueError(f"view {view.name}: no depth range (cam file or sparse points needed)")
+    if not config.depth.is_auto:
+        return config.depth
     sources = scene.neighbor_indices(index, config.num_source_views)
     views = [view] + [scene.views[j] for j in sources]
-    return config.depth.for_view(np.stack([v.K for v in views]),
+    levels = coarse_levels(config, view.width, view.height)
+    width, height = coarse_size(view.width, view.height, levels) if levels else (view.width,
+                                                                                 view.height)
+    return config.depth.for_view(coarse_cameras(np.stack([v.K for v in views]), levels),
                                  np.stack([v.cam_from_world for v in views]),
-                                 view.depth_min, view.depth_max, view.width, view.height)
+                                 view.depth_min, view.depth_max, width, height)
 
 
 def relative_depth_step(scene: Scene, index: int, config: ModelSection, depth: float) -> float:
-    """The relative spacing (step / depth) of view ``index``'s depth hypotheses at ``depth``,
-    with the D it is inferred with (``num_depths``, or what "auto" resolves to for it)."""
+    """The relative spacing (step / depth) of view ``index``'s final depth hypotheses at
+    ``depth``: the sweep's, with the D it is inferred with (``num_depths``, or what "auto"
+    resolves to for it), times ``coarse_to_fine.step_ratio`` behind a coarse sweep (the narrow
+    pass's spacing)."""
     view = scene.views[index]
     sampling = scene_view_sampling(scene, index, config)
     intervals = sampling.num_depths - 1
     if sampling.spacing == "inverse_depth":
-        return depth * (1.0 / view.depth_min - 1.0 / view.depth_max) / intervals
-    return (view.depth_max - view.depth_min) / intervals / depth
+        step = depth * (1.0 / view.depth_min - 1.0 / view.depth_max) / intervals
+    else:
+        step = (view.depth_max - view.depth_min) / intervals / depth
+    if coarse_levels(config, view.width, view.height):
+        step *= config.coarse_to_fine.step_ratio
+    return step
 
 
 class DepthInferencer:
@@ -144,6 +196,7 @@ class DepthInferencer:
         if self.device.type == "cuda":
             torch.backends.cudnn.benchmark = True    # one image size per run: tune convs once
         self.engine = None
+        self._two_pass: dict[int, object] = {}   # coarse levels -> CoarseToFineEngine
         if config.estimator == "network":
             from model.inference import SweepEngine
             path = checkpoint_path(config)
@@ -155,6 +208,22 @@ class DepthInferencer:
                      ", depth step compiled" if self.engine.compiled else "")
         else:
             self.metadata = {"estimator": "planesweep"}
+
+    def _engine(self, levels: int):
+        """The sweep for views halved ``levels`` times for the coarse pass (0: single)."""
+        if not levels:
+            return self.engine
+        if levels not in self._two_pass:
+            from model.inference import CoarseToFineEngine, SweepEngine
+            path = narrow_checkpoint_path(self.config)
+            fine, _ = load_model(path, self.device)
+            self._two_pass[levels] = CoarseToFineEngine(
+                self.engine, SweepEngine(fine, self.config.precision, self.config.compile),
+                self.config.coarse_to_fine, levels)
+            log.info("coarse-to-fine: the sweep on the views halved %d time(s), then %d depths "
+                     "per pixel at full size (%s)", levels, self.config.coarse_to_fine.num_hypotheses,
+                     path)
+        return self._two_pass[levels]
 
     def infer(self, scene: Scene, index: int) -> tuple[np.ndarray, np.ndarray]:
         """Depth (H, W) and probability (H, W) of view ``index``, float32 numpy."""
@@ -179,11 +248,13 @@ class DepthInferencer:
                     yield index, exc
 
     def _estimate(self, batch: ViewBatch) -> tuple[np.ndarray, np.ndarray]:
-        hyp = view_sampling(self.config.depth, batch).hypotheses(batch.depth_min,
-                                                                 batch.depth_max).float()
+        height, width = batch.images.shape[-2:]
+        levels = coarse_levels(self.config, width, height)
+        hyp = view_sampling(self.config.depth, batch, levels).hypotheses(batch.depth_min,
+                                                                         batch.depth_max).float()
         if self.engine is not None:
-            est = self.engine.estimate(batch.images, batch.K, batch.cam_from_world, hyp,
-                                       self.config.prob_radius, self.config.refinement)
+            est = self._engine(levels).estimate(batch.images, batch.K, batch.cam_from_world, hyp,
+                                                self.config.prob_radius, self.config.refinement)
         else:
             from model.planesweep import plane_sweep_depth
             est = plane_sweep_depth(batch.images, batch.K, batch.cam_from_world, hyp,

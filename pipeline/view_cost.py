@@ -60,6 +60,10 @@ class ViewCost:
     eager_s: float
     compiled_s: float | None
     peak_bytes: int
+    coarse: tuple[int, int] | None = None
+    """Coarse-to-fine: the (width, height) of the coarse sweep (its D = ``num_depths``), then
+    ``narrow_depths`` per pixel at the full size; None: one sweep at the full size."""
+    narrow_depths: int = 0
 
 
 def measure_view_cost(model: ModelSection, width: int, height: int, num_views: int,
@@ -84,13 +88,24 @@ def measure_view_cost(model: ModelSection, width: int, height: int, num_views: i
         torch.set_num_threads(previous)
         if device.type == "cuda":
             torch.cuda.empty_cache()
-    eager_s = (t_view + num_depths * t_step) * width * height / (probe[0] * probe[1])
+    from pipeline.inference import coarse_levels, coarse_size
+
+    full = width * height / (probe[0] * probe[1])
+    levels = coarse_levels(model, width, height)
+    coarse, narrow = None, 0
+    if levels:     # the coarse sweep at its size, then features and the narrow steps at full size
+        coarse, narrow = coarse_size(width, height, levels), model.coarse_to_fine.num_hypotheses
+        small = coarse[0] * coarse[1] / (probe[0] * probe[1])
+        eager_s = t_view * (small + full) + t_step * (num_depths * small + narrow * full)
+    else:
+        eager_s = (t_view + num_depths * t_step) * full
     compiled = model.estimator == "network" and model.compile and device.type == "cpu"
     speedup = COMPILED_SPEEDUP_CPU[compiled_precision(model.precision, device)]
     per_px = memory["peak_bytes"] / (memory_px[0] * memory_px[1])
     return ViewCost(model.estimator, width, height, num_views, num_depths, device.type, threads,
                     probe, eager_s, eager_s / speedup if compiled else None,
-                    int(timer.weight_bytes + per_px * width * height))
+                    int((2 if levels else 1) * timer.weight_bytes + per_px * width * height),
+                    coarse, narrow)
 
 
 def compiled_precision(precision: str, device: torch.device) -> str:
@@ -217,8 +232,11 @@ def describe_view_cost(cost: ViewCost) -> str:
         speed = (f"about {_seconds(cost.compiled_s)} per view ({cost.estimator} compiled, "
                  f"~{cost.eager_s / cost.compiled_s:.2g}x the eager {_seconds(cost.eager_s)})")
     threads = f"{cost.threads} torch thread{'s' if cost.threads != 1 else ''}"
+    sweep = (f"D={cost.num_depths}" if cost.coarse is None else
+             f"coarse-to-fine: D={cost.num_depths} at {cost.coarse[0]}x{cost.coarse[1]}, then "
+             f"{cost.narrow_depths} depths per pixel")
     return (f"estimate: {speed}, at most {cost.peak_bytes / 1e9:.2f} GB of tensors, at "
-            f"{cost.width}x{cost.height}, D={cost.num_depths}, {cost.num_views} views, on "
+            f"{cost.width}x{cost.height}, {sweep}, {cost.num_views} views, on "
             f"{cost.device} with {threads} (eager steps timed at {cost.probe[0]}x{cost.probe[1]} "
             "and scaled)")
 

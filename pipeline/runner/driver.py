@@ -189,12 +189,18 @@ def _with_scene_crs(config: RunConfig, scene: Scene) -> RunConfig:
 
 
 def checkpoint_fingerprint(config: RunConfig) -> str:
-    """sha256 of the checkpoint file (network), or a constant naming the plane sweep."""
+    """sha256 of the checkpoint file (network; and of the narrow pass's unless model.passes is
+    single), or a constant naming the plane sweep."""
     if config.model.estimator != "network":
         return f"none:{config.model.estimator}"
-    from pipeline.inference import checkpoint_path
+    from pipeline.checkpoints import DEFAULT_NARROW_WEIGHTS
+    from pipeline.inference import checkpoint_path, narrow_checkpoint_path
 
-    return file_fingerprint(checkpoint_path(config.model))
+    main = file_fingerprint(checkpoint_path(config.model))
+    if config.model.passes == "single" or (config.model.narrow_checkpoint is None
+                                           and not DEFAULT_NARROW_WEIGHTS.is_file()):
+        return main
+    return f"{main}+narrow:{file_fingerprint(narrow_checkpoint_path(config.model))}"
 
 
 def fingerprints(scene: Scene, config: RunConfig, checkpoint: str) -> dict[str, str]:

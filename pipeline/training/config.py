@@ -7,6 +7,7 @@ from typing import Literal
 
 from model.config import ModelConfig
 from model.hypotheses import DepthSampling
+from model.narrow import NarrowSampling
 from pipeline.training.samples import SampleSpec
 
 
@@ -56,6 +57,27 @@ class Validation:
 
 
 @dataclass(frozen=True)
+class NarrowTraining:
+    """Train the coarse-to-fine sweep's narrow pass (``model.inference.CoarseToFineEngine``).
+
+    Per batch, the frozen coarse network (``coarse_checkpoint``) sweeps the crops halved, with
+    a D drawn from ``coarse_depths``; the trained network then classifies the ground truth among
+    ``sampling``'s depths around that coarse depth, upsampled, at the crops' full size."""
+
+    sampling: NarrowSampling = field(default_factory=NarrowSampling)
+    coarse_checkpoint: str | None = None
+    """Weights of the coarse sweep (None: the shipped ``model/weights/d2hc_aerial.pt``)."""
+    coarse_depths: tuple[int, int] = (48, 128)
+    """The coarse sweep's D is drawn uniformly from this range (inclusive) per batch, so the
+    narrow pass learns every spacing ``num_depths: auto`` may give it."""
+
+    def __post_init__(self):
+        low, high = self.coarse_depths
+        if not 2 <= low <= high:
+            raise ValueError(f"narrow.coarse_depths must be 2 <= low <= high, got {self.coarse_depths}")
+
+
+@dataclass(frozen=True)
 class TrainConfig:
     """Everything ``d2hc train`` needs."""
 
@@ -65,6 +87,12 @@ class TrainConfig:
     samples: SampleSpec = field(default_factory=SampleSpec)
     depth: DepthSampling = field(default_factory=lambda: DepthSampling(64, "inverse_depth"))
     validation: Validation = field(default_factory=Validation)
+    narrow: NarrowTraining | None = None
+    """Set: train the narrow pass of the coarse-to-fine sweep instead of the full sweep (and
+    validate the two passes together, the coarse planes from ``validation.depth``)."""
+    init_checkpoint: str | None = None
+    """Start from these weights (a d2hc checkpoint) instead of a random initialisation; the
+    model config must match ``model``."""
     batch_size: int = 2
     steps: int = 20000
     learning_rate: float = 1e-3

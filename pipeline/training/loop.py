@@ -19,11 +19,12 @@ import numpy as np
 import torch
 
 from configs.loader import to_dict
-from model.inference import SweepEngine
-from model.loss import depth_classification_loss
+from model.inference import CoarseToFineEngine, SweepEngine
+from model.loss import depth_classification_loss, narrow_classification_loss
+from model.narrow import inverse_depth_step, upsample_depth
 from model.network import DHRMVSNet
 from model.precision import cpu_supports_bf16
-from pipeline.checkpoints import read_checkpoint, save_checkpoint
+from pipeline.checkpoints import DEFAULT_WEIGHTS, load_model, read_checkpoint, save_checkpoint
 from pipeline.training.config import TrainConfig
 from pipeline.training.data import folder_scenes, synth_scene, synth_seeds
 from pipeline.training.samples import SceneSamples, collate
@@ -71,6 +72,32 @@ class ScenePool:
         return samplers[int(rng.integers(len(samplers)))].draw(rng)
 
 
+class NarrowTargets:
+    """The narrow pass's hypotheses for a batch: the frozen coarse sweep over the halved crops
+    (``TrainConfig.narrow``), upsampled, and the narrow depths around it."""
+
+    def __init__(self, config: TrainConfig, device: torch.device):
+        self.narrow = config.narrow
+        path = self.narrow.coarse_checkpoint or DEFAULT_WEIGHTS
+        net, _ = load_model(path, device)
+        self.engine = SweepEngine(net, "fp32")
+        self.two_pass = lambda fine: CoarseToFineEngine(self.engine, fine, self.narrow.sampling)
+
+    def hypotheses(self, batch: dict[str, torch.Tensor], spacing: str,
+                   rng: np.random.Generator) -> torch.Tensor:
+        """(B, K, h, w) ascending depths around the coarse sweep's depth of each crop."""
+        from model.hypotheses import DepthSampling
+
+        low, high = self.narrow.coarse_depths
+        planes = DepthSampling(int(rng.integers(low, high + 1)), spacing).hypotheses(
+            batch["depth_min"], batch["depth_max"]).float()
+        two_pass = self.two_pass(None)
+        images, K = two_pass.coarse_views(batch["images"], batch["K"])
+        coarse = self.engine.estimate(images, K, batch["cam_from_world"], planes, 1, "parabola")
+        centre = upsample_depth(coarse.depth, *batch["images"].shape[-2:])
+        return self.narrow.sampling.hypotheses(centre, inverse_depth_step(planes))
+
+
 def _to_tensors(batch: dict, device: torch.device) -> dict[str, torch.Tensor]:
     return {k: torch.from_numpy(np.ascontiguousarray(v)).to(device) for k, v in batch.items()}
 
@@ -89,9 +116,19 @@ def train(config: TrainConfig, out_dir: Path, resume: bool = False, max_steps: i
     torch.set_flush_denormal(True)
     torch.manual_seed(config.seed)
     net = DHRMVSNet(config.model).to(device)
+    if config.init_checkpoint and not resume:
+        start, _ = load_model(config.init_checkpoint, device)
+        if start.config != config.model:
+            raise ValueError(f"init_checkpoint {config.init_checkpoint}: its model config differs "
+                             "from the training config's model")
+        net.load_state_dict(start.state_dict())
+        log.info("starting from the weights of %s", config.init_checkpoint)
+    targets = NarrowTargets(config, device) if config.narrow else None
     engine = SweepEngine(net, training_precision(config, device), config.compile)
     # validation as inference runs: the fast path when compiling, else the fp32 reference
     validation_engine = SweepEngine(net, "auto" if config.compile else "fp32", config.compile)
+    if targets is not None:   # the narrow pass is validated behind the coarse sweep
+        validation_engine = targets.two_pass(validation_engine)
     optimizer = torch.optim.Adam(net.parameters(), lr=config.learning_rate)
     rng = np.random.default_rng(config.seed)
     step, history = 0, {"train": [], "val": []}
@@ -119,10 +156,18 @@ def train(config: TrainConfig, out_dir: Path, resume: bool = False, max_steps: i
         for group in optimizer.param_groups:
             group["lr"] = learning_rate(config, step)
         batch = _to_tensors(collate([pool.draw(rng) for _ in range(config.batch_size)]), device)
-        hyp = config.depth.hypotheses(batch["depth_min"], batch["depth_max"]).float()
+        if targets is None:
+            hyp = config.depth.hypotheses(batch["depth_min"], batch["depth_max"]).float()
+        else:
+            with torch.no_grad():
+                hyp = targets.hypotheses(batch, config.depth.spacing, rng)
         logits = engine.logits(batch["images"], batch["K"], batch["cam_from_world"], hyp)
-        loss, stats = depth_classification_loss(logits, batch["gt_depth"], batch["depth_min"],
-                                                batch["depth_max"], config.depth)
+        if targets is None:
+            loss, stats = depth_classification_loss(logits, batch["gt_depth"], batch["depth_min"],
+                                                    batch["depth_max"], config.depth)
+        else:
+            loss, stats = narrow_classification_loss(logits, batch["gt_depth"], hyp,
+                                                     config.narrow.sampling)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(net.parameters(), config.grad_clip_norm)
