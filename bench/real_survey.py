@@ -20,18 +20,7 @@ from pathlib import Path
 from pipeline.sfm import SfmOptions, run_sfm
 from pipeline.sfm.photos import IMAGE_SUFFIXES
 
-
-def cpu_flags() -> str:
-    flags = set()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("flags"):
-                flags.update(line.split(":", 1)[1].split())
-                break
-    except OSError:
-        pass
-    wanted = ("avx2", "avx512f", "avx512_bf16", "amx_bf16")
-    return " ".join(f for f in wanted if f in flags) or "unknown"
+from machine import cpu_flags
 
 
 def block(photos: Path, count: int, folder: Path) -> Path:

@@ -1,8 +1,15 @@
 """Depth inference speed: the fast path against today's reference, alternately, in one run.
 
-Run: ``.venv/bin/python bench/speed.py [--sizes 384x288 768x576] [--depths 128] [--sources 4]
-[--threads 2] [--repeats 2] [--precision auto] [--device cpu|cuda] [--checkpoint FILE]
-[--no-demo | --demo-only] [--work /tmp/d2hc_speed]``
+Run: ``.venv/bin/python bench/speed.py [--compare passes|precision] [--sizes 384x288 768x576]
+[--depths 128] [--sources 4] [--threads 2] [--repeats 2] [--precision auto] [--device cpu|cuda]
+[--checkpoint FILE] [--seeds 4242 ...] [--no-demo | --demo-only] [--work /tmp/d2hc_speed]``
+
+``--compare passes`` (the default): today's default (one sweep at the input size, D=128, the
+fast path) against the coarse-to-fine sweep (D=128 and D=auto for the coarse sweep) and the
+run's current default, as ``d2hc run``'s inferencer runs each: first view (compiling included),
+best warm view, the speed-up over today's, and depth within 0.25% / 1% of the ground truth of
+the central view of each ``--seeds`` survey. The rest of this docstring is ``--compare
+precision``.
 
 For each size, a synthetic survey (``d2hc synth``, seed 4242) is rendered and one central view
 with its ``--sources`` best neighbours is read through the product's reader, then:
@@ -48,14 +55,78 @@ SEED = 4242
 CONV_OPS = {"cpu": "aten::mkldnn_convolution", "cuda": "aten::convolution"}
 
 
+def survey_scene(work: Path, width: int, height: int, sources: int, seed: int = SEED):
+    """A 3x3-ish synthetic survey at this size and its central view (the one with the most
+    sources)."""
+    folder = work / f"survey_{width}x{height}" if seed == SEED else work / f"survey_{width}x{height}_{seed}"
+    if not (folder / "synth_meta.json").is_file():
+        synthesize_scene(folder, 9, size=(width, height), seed=seed)
+    scene = read_scene(folder)
+    return scene, max(range(len(scene)), key=lambda i: len(scene.neighbor_indices(i, sources)))
+
+
 def survey_view(work: Path, width: int, height: int, sources: int, device: torch.device):
     """The central view of a 3x3-ish synthetic survey at this size and its best sources."""
-    folder = work / f"survey_{width}x{height}"
-    if not (folder / "synth_meta.json").is_file():
-        synthesize_scene(folder, 9, size=(width, height), seed=SEED)
-    scene = read_scene(folder)
-    index = max(range(len(scene)), key=lambda i: len(scene.neighbor_indices(i, sources)))
+    scene, index = survey_scene(work, width, height, sources)
     return view_batch(scene, index, sources, device)
+
+
+PASSES = {
+    "today": ["model.passes=single", "model.depth.num_depths=128"],
+    "coarse_to_fine D=128": ["model.passes=coarse_to_fine", "model.depth.num_depths=128"],
+    "coarse_to_fine D=auto": ["model.passes=coarse_to_fine", "model.depth.num_depths=auto"],
+    "default": [],
+}
+"""``--compare passes``: today's default (one sweep at the input size, D=128, the fast path)
+against the coarse-to-fine sweep and the run's current default, each as ``d2hc run``'s
+inferencer runs it (``pipeline.inference.DepthInferencer``)."""
+
+
+def bench_passes(args, width: int, height: int, device: torch.device) -> list[dict]:
+    """Per setting of ``PASSES``: first view (compiling included), best warm view of
+    ``--repeats`` taken alternately, and depth against the ground truth, over ``--seeds``."""
+    import numpy as np
+
+    from fusion.metrics import depth_metrics
+    from pipeline.config import load_run_config
+    from pipeline.image_io import read_depth_gt
+    from pipeline.inference import DepthInferencer, scene_view_sampling
+
+    views = [survey_scene(args.work, width, height, args.sources, seed) for seed in args.seeds]
+    common = [f"model.num_source_views={args.sources}", f"model.device={device.type}",
+              f"model.precision={args.precision}", f"model.torch_threads={args.threads}"]
+    inferencers, rows = {}, {}
+    for name, settings in PASSES.items():
+        config = load_run_config(None, common + settings).model
+        inferencers[name] = DepthInferencer(config)
+        scene, index = views[0]
+        first = timed(lambda: inferencers[name].infer(scene, index), device)
+        rows[name] = {"setting": name, "size": f"{width}x{height}", "first_s": first, "warm": [],
+                      "D": scene_view_sampling(scene, index, config).num_depths, "metrics": []}
+    for _ in range(args.repeats):
+        for name, inferencer in inferencers.items():
+            scene, index = views[0]
+            rows[name]["warm"].append(timed(lambda: inferencer.infer(scene, index), device))
+    for name, inferencer in inferencers.items():
+        preds, gts = [], []
+        for scene, index in views:
+            preds.append(inferencer.infer(scene, index)[0].ravel())
+            gts.append(read_depth_gt(scene.views[index]).ravel())
+        found = depth_metrics(np.concatenate(preds), np.concatenate(gts))
+        rows[name].update({k: float(v) for k, v in found.items() if k.startswith("within")})
+    return list(rows.values())
+
+
+def print_passes(rows: list[dict]) -> None:
+    print("\n| size | setting | D (coarse) | first view s | warm s/view | speed-up vs today | "
+          "first / warm | within 0.25% | within 1% |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    today = {r["size"]: min(r["warm"]) for r in rows if r["setting"] == "today"}
+    for r in rows:
+        warm = min(r["warm"])
+        print(f"| {r['size']} | {r['setting']} | {r['D']} | {r['first_s']:.1f} | {warm:.1f} | "
+              f"**{today[r['size']] / warm:.2f}x** | {r['first_s'] / warm:.2f} | "
+              f"{r['within_0.25pct']:.4f} | {r['within_1pct']:.4f} |")
 
 
 def conv_flops_per_step(engine: SweepEngine, batch, hyp) -> int:
@@ -198,6 +269,11 @@ def main() -> None:
     parser.add_argument("--no-demo", action="store_true", help="skip the demo's infer stage")
     parser.add_argument("--demo-only", action="store_true", help="only the demo's infer stage")
     parser.add_argument("--work", type=Path, default=Path("/tmp/d2hc_speed"))
+    parser.add_argument("--compare", choices=("passes", "precision"), default="passes",
+                        help="passes: today's default against coarse-to-fine (PASSES); "
+                             "precision: the fp32 eager reference against the fast path")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[SEED],
+                        help="--compare passes: surveys whose central view's depth is scored")
     args = parser.parse_args()
     logging.basicConfig(level=logging.WARNING)
     device = torch.device(args.device)
@@ -207,8 +283,18 @@ def main() -> None:
     if device.type == "cuda":
         torch.backends.cudnn.benchmark = True
     name = f" ({torch.cuda.get_device_name(device)})" if device.type == "cuda" else ""
-    print(f"device {device}{name}, torch threads {torch.get_num_threads()}, D={args.depths}, "
-          f"{args.sources} source views, {args.checkpoint.name}, best of {args.repeats} alternate runs")
+    from machine import cpu_flags
+
+    print(f"device {device}{name}, cpu flags {cpu_flags()}, torch threads "
+          f"{torch.get_num_threads()}, D={args.depths}, {args.sources} source views, "
+          f"{args.checkpoint.name}, best of {args.repeats} alternate runs")
+    if args.compare == "passes":
+        rows = []
+        for size in args.sizes:
+            width, height = (int(v) for v in size.lower().split("x"))
+            rows += bench_passes(args, width, height, device)
+            print_passes(rows)
+        return
     rows = []
     for size in ([] if args.demo_only else args.sizes):
         width, height = (int(v) for v in size.lower().split("x"))

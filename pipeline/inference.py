@@ -9,6 +9,7 @@ from __future__ import annotations
 import functools
 import logging
 import os
+import time
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
@@ -197,6 +198,7 @@ class DepthInferencer:
             torch.backends.cudnn.benchmark = True    # one image size per run: tune convs once
         self.engine = None
         self._two_pass: dict[int, object] = {}   # coarse levels -> CoarseToFineEngine
+        self._warm: set[tuple[int, ...]] = set()  # (V, 3, H, W) compiled for (``warm_up``)
         if config.estimator == "network":
             from model.inference import SweepEngine
             path = checkpoint_path(config)
@@ -247,12 +249,35 @@ class DepthInferencer:
                 except Exception as exc:  # recorded per view by the caller
                     yield index, exc
 
+    def warm_up(self, batch: ViewBatch) -> None:
+        """Compile the network's graphs for ``batch``'s shapes now, on a two-plane sweep, taking
+        turns with the other processes of this machine (``pipeline.compile_cache``): the first
+        compiles, the others then load the graphs from inductor's cache. Once per shape; nothing
+        to do for an eager engine or the plane sweep."""
+        shape = tuple(batch.images.shape[1:])
+        if self.engine is None or not self.engine.compiled or shape in self._warm:
+            return
+        from pipeline.compile_cache import compile_turn
+
+        height, width = shape[-2:]
+        levels = coarse_levels(self.config, width, height)
+        planes = DepthSampling(2, self.config.depth.spacing).hypotheses(batch.depth_min,
+                                                                         batch.depth_max).float()
+        with compile_turn(f"{width}x{height}x{shape[0]}") as waited:
+            start = time.perf_counter()
+            self._engine(levels).estimate(batch.images, batch.K, batch.cam_from_world, planes,
+                                          self.config.prob_radius, self.config.refinement)
+        self._warm.add(shape)
+        log.info("network compiled for %dx%d, %d views in %.1f s (%.1f s waiting for another "
+                 "process's compile)", width, height, shape[0], time.perf_counter() - start, waited)
+
     def _estimate(self, batch: ViewBatch) -> tuple[np.ndarray, np.ndarray]:
         height, width = batch.images.shape[-2:]
         levels = coarse_levels(self.config, width, height)
         hyp = view_sampling(self.config.depth, batch, levels).hypotheses(batch.depth_min,
                                                                          batch.depth_max).float()
         if self.engine is not None:
+            self.warm_up(batch)
             est = self._engine(levels).estimate(batch.images, batch.K, batch.cam_from_world, hyp,
                                                 self.config.prob_radius, self.config.refinement)
         else:

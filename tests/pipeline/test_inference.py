@@ -120,3 +120,65 @@ def test_lambda_from_depth_steps_keeps_more_points_the_more_steps_it_allows(run_
         assert summary.complete
         kept.append(summary.num_points)
     assert 0 < kept[0] < kept[1]
+
+
+def test_passes_choose_the_coarse_to_fine_sweep_by_size(tmp_path, monkeypatch):
+    """auto: two passes from 2 x coarse_size_px (768 px with the default 384), halved as often
+    as the longest side stays >= coarse_size_px; single never; coarse_to_fine at least once;
+    the plane sweep always sweeps once."""
+    weights = tmp_path / "narrow.pt"
+    weights.write_bytes(b"x")
+    monkeypatch.setattr(inference, "DEFAULT_NARROW_WEIGHTS", weights)
+    auto = ModelSection()
+    assert inference.coarse_levels(auto, 384, 288) == 0
+    assert inference.coarse_levels(auto, 767, 575) == 0
+    assert inference.coarse_levels(auto, 768, 576) == 1
+    assert inference.coarse_levels(auto, 1600, 1200) == 2
+    assert inference.coarse_levels(ModelSection(passes="single"), 1600, 1200) == 0
+    assert inference.coarse_levels(ModelSection(passes="coarse_to_fine"), 384, 288) == 1
+    assert inference.coarse_levels(ModelSection(estimator="planesweep"), 1600, 1200) == 0
+    # no narrow weights shipped: auto sweeps once; an explicit request stays an error
+    monkeypatch.setattr(inference, "DEFAULT_NARROW_WEIGHTS", tmp_path / "absent.pt")
+    assert inference.coarse_levels(auto, 768, 576) == 0
+    with pytest.raises(FileNotFoundError, match="narrow-pass"):
+        inference.narrow_checkpoint_path(ModelSection(passes="coarse_to_fine"))
+
+
+def test_coarse_to_fine_depth_step_is_the_narrow_pass_spacing(run_scene):
+    """The filter's lambda follows the final hypotheses: behind a coarse sweep of D planes (at
+    half size), the narrow pass's step_ratio of its spacing."""
+    from pipeline.readers import read_scene
+
+    scene = read_scene(run_scene[0])
+    single = ModelSection(passes="single")
+    two = ModelSection(passes="coarse_to_fine")
+    index = next(i for i, v in enumerate(scene.views) if v.depth_min)
+    depth = scene.views[index].depth_min * 1.5
+    assert inference.relative_depth_step(scene, index, two, depth) == pytest.approx(
+        0.5 * inference.relative_depth_step(scene, index, single, depth), rel=1e-12)
+
+
+def test_a_second_process_loads_the_first_ones_compile(tmp_path, monkeypatch):
+    """The compile lock: a process that finds it held waits for it (and then finds the
+    graphs in the shared cache)."""
+    import subprocess
+    import sys
+    import time
+
+    import pipeline.compile_cache as cache
+
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path))
+    assert cache.inductor_cache_dir() == tmp_path     # (and torch's inductor is imported)
+    holder = ("import time, pipeline.compile_cache as c\n"
+              "with c.compile_turn('8x8x2'):\n"
+              "    print('held', flush=True); time.sleep(2.0)\n")
+    child = subprocess.Popen([sys.executable, "-c", holder], stdout=subprocess.PIPE, text=True,
+                             env={**__import__("os").environ, "TORCHINDUCTOR_CACHE_DIR": str(tmp_path)})
+    assert child.stdout.readline().strip() == "held"
+    start = time.perf_counter()
+    with cache.compile_turn("8x8x2") as waited:
+        assert time.perf_counter() - start >= 0.5 and waited >= 0.5
+    with cache.compile_turn("other") as waited:
+        assert waited < 0.5          # another size: its own lock
+    child.wait(timeout=30)
+    assert (tmp_path / "d2hc-compile-8x8x2.lock").is_file()
