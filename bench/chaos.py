@@ -39,7 +39,7 @@ from pathlib import Path
 import psutil
 
 from pipeline.io.ply_merge import read_ply_header
-from pipeline.runner.tileplan import read_tile_plan
+from pipeline.run_folder import read_tile_plan
 from pipeline.store import ARRAYS, CorruptChunkError, RunStore
 from pipeline.synth import synthesize_scene
 

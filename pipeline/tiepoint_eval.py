@@ -41,7 +41,7 @@ def _run_scene(out: Path):
     from pipeline.config import SceneSection
     from pipeline.fingerprint import scene_fingerprint
     from pipeline.readers import detect_layout, read_scene
-    from pipeline.runner.driver import RUN_STATE_FILE, WORK_DIR, read_run_state
+    from pipeline.run_folder import RUN_STATE_FILE, WORK_DIR, read_run_state
     from pipeline.store import RunStore
 
     state_path = out / RUN_STATE_FILE
@@ -77,7 +77,7 @@ def _model_folders(scene: Scene, scene_path: Path, out: Path) -> tuple[Path, Pat
     """(model folder, image folder) of the sparse model the run read: the undistorted one in
     ``OUT/work`` when the scene's views are its images, else the scene's own."""
     from pipeline.readers.colmap import UNDISTORTED_DIR, find_colmap_model
-    from pipeline.runner.driver import WORK_DIR
+    from pipeline.run_folder import WORK_DIR
 
     undistorted = out.resolve() / WORK_DIR / UNDISTORTED_DIR
     root = (undistorted if all(Path(v.image_path).is_relative_to(undistorted)

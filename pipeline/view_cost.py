@@ -211,8 +211,8 @@ def typical_num_depths(scene: Scene, model: ModelSection) -> int:
 def scene_view_cost(config: RunConfig, scene: Scene) -> ViewCost:
     """``measure_view_cost`` for a typical view of ``scene`` (read with ``config.scene``) as
     ``config`` runs it: its size, sources and D, the torch threads a task gets here."""
+    from pipeline.cluster_sizing import task_torch_threads
     from pipeline.inference import resolve_estimator
-    from pipeline.runner.cluster import task_torch_threads
 
     model = resolve_estimator(config.model)
     width, height = max(((v.width, v.height) for v in scene.views), key=lambda s: s[0] * s[1])

@@ -13,7 +13,7 @@ from pipeline.runner.driver import EXIT_COMPLETE, EXIT_INCOMPLETE
 
 
 def run(args: argparse.Namespace) -> int:
-    from pipeline.runner.status import format_status, run_status
+    from pipeline.run_status import format_status, run_status
 
     status = run_status(args.out)
     print(format_status(status, max_failures=args.max_failures))

@@ -16,6 +16,9 @@ shows the error in its place (and logs it) so the rest of the page is still writ
 has inline CSS, no scripts and no resource outside the run folder. Writing order: the PNGs
 (each atomically), then the page (atomically), then PNGs of earlier reports the new page does
 not show are removed; a reader sees either the old page or the new one with its images.
+
+The report reads the folder through ``pipeline.run_folder`` and ``pipeline.run_status`` and
+imports nothing from ``pipeline.runner``, whose last stage calls it.
 """
 
 from __future__ import annotations
@@ -26,13 +29,14 @@ from pathlib import Path
 
 from pipeline.io.atomic import write_text_atomic
 from pipeline.report.html import Markup, missing, page
-from pipeline.report.inputs import TASKS_FILE, latest_run, read_task_records
+from pipeline.report.inputs import latest_run, read_task_records
 from pipeline.report.sections import SECTIONS, Images, RunFolder, header, page_title
-from pipeline.runner.tileplan import REPORT_FILE
+from pipeline.run_folder import (REPORT_FILE, REPORT_FILES_DIR, RUN_STATE_FILE, TASK_LOG_FILE,
+                                 read_run_state)
+from pipeline.run_status import run_status
+from pipeline.store import RunStore
 
 log = logging.getLogger("d2hc.report")
-
-FILES_DIR = "report_files"
 
 
 class NoRunError(FileNotFoundError):
@@ -44,10 +48,6 @@ def open_run_folder(out: str | os.PathLike) -> RunFolder:
 
     ``NoRunError`` when ``out`` is not a folder or holds neither ``run.json`` nor a store.
     """
-    from pipeline.runner.driver import RUN_STATE_FILE, read_run_state
-    from pipeline.runner.status import run_status
-    from pipeline.store import RunStore
-
     out = Path(out)
     if not out.is_dir():
         raise NoRunError(f"{out}: no such run folder")
@@ -69,7 +69,7 @@ def open_run_folder(out: str | os.PathLike) -> RunFolder:
             status = run_status(out)
         except ValueError as exc:   # an unreadable tile plan, say: the rest can still be shown
             status_error = str(exc)
-    loaded = read_task_records(out / TASKS_FILE)
+    loaded = read_task_records(out / TASK_LOG_FILE)
     tasks, earlier, bad = None, 0, 0
     if loaded is not None:
         records, bad = loaded
@@ -86,7 +86,7 @@ def write_report(out: str | os.PathLike) -> Path:
     ``NoRunError`` (a FileNotFoundError) when ``out`` holds no run.
     """
     run = open_run_folder(out)
-    images = Images(run.out / FILES_DIR)
+    images = Images(run.out / REPORT_FILES_DIR)
     sections = [(anchor, title, _build(title, build, run, images))
                 for anchor, title, build in SECTIONS]
     path = run.out / REPORT_FILE
@@ -115,4 +115,4 @@ def _remove_stale(images: Images) -> None:
             entry.unlink(missing_ok=True)
 
 
-__all__ = ["FILES_DIR", "NoRunError", "REPORT_FILE", "open_run_folder", "write_report"]
+__all__ = ["NoRunError", "open_run_folder", "write_report"]

@@ -15,13 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.runner.tasks import TASK_LOG_FILE
-from pipeline.runner.tileplan import (COVERAGE, DSM_FILE, DSM_PREVIEW, ORTHO_FILE, ORTHO_PREVIEW,
-                                      RASTER_DIR)
+from pipeline.run_folder import (COVERAGE_FILE, DSM_FILE, DSM_PREVIEW, EVAL_FILE, ORTHO_FILE,
+                                 ORTHO_PREVIEW)
 
-TASKS_FILE = TASK_LOG_FILE
-EVAL_FILE = "eval.json"
-COVERAGE_FILE = f"{RASTER_DIR}/{COVERAGE}"
 MAX_FILTER_VIEWS = 1000
 """At most this many views (evenly spaced) are read for the filter's kept share."""
 _COVERAGE_BLOCK_CELLS = 1 << 22

@@ -21,11 +21,11 @@ from pipeline.io.atomic import write_bytes_atomic
 from pipeline.report import figures
 from pipeline.report.html import (Markup, details, duration, esc, image, missing, number,
                                   para, pre, size, table)
-from pipeline.report.inputs import (COVERAGE_FILE, EVAL_FILE, MAX_FILTER_VIEWS, TASKS_FILE,
-                                    TaskRecord, coverage_stats, evenly_spaced,
+from pipeline.report.inputs import (MAX_FILTER_VIEWS, TaskRecord, coverage_stats, evenly_spaced,
                                     filter_kept_shares, products, read_json, stage_task_totals,
                                     view_label, worker_use)
-from pipeline.runner.tileplan import DSM_PREVIEW, ORTHO_PREVIEW
+from pipeline.run_folder import (CONFIG_FILE, COVERAGE_FILE, DSM_PREVIEW, EVAL_FILE,
+                                 ORTHO_PREVIEW, TASK_LOG_FILE)
 
 MAX_PREVIEW_VIEWS = 4
 MAX_FAILURES = 20
@@ -40,7 +40,7 @@ MAX_TIEPOINT_VIEWS = 200
 @dataclass(frozen=True, eq=False)
 class RunFolder:
     """What the report reads once: the folder, run.json (or why not), the store (None when there
-    is none), its status (``pipeline.runner.status.RunStatus``, or why not), and the task
+    is none), its status (``pipeline.run_status.RunStatus``, or why not), and the task
     records of the folder's latest run (None: no tasks.jsonl)."""
 
     out: Path
@@ -113,12 +113,12 @@ def page_title(run: RunFolder) -> str:
 
 
 def _config(out: Path) -> Markup:
-    path = out / "config.yaml"
+    path = out / CONFIG_FILE
     if not path.is_file():
-        return missing("config.yaml not found: the resolved config is not known.")
+        return missing(f"{CONFIG_FILE} not found: the resolved config is not known.")
     if path.stat().st_size > MAX_CONFIG_BYTES:
-        return para("Resolved config: ", Markup('<a href="config.yaml">config.yaml</a>'))
-    return details("Resolved config (config.yaml)", pre(path.read_text(errors="replace")))
+        return para("Resolved config: ", Markup(f'<a href="{CONFIG_FILE}">{CONFIG_FILE}</a>'))
+    return details(f"Resolved config ({CONFIG_FILE})", pre(path.read_text(errors="replace")))
 
 
 # --- products and images ------------------------------------------------------------------------
@@ -278,16 +278,16 @@ def stages_section(run: RunFolder, images: Images) -> Markup:
 
 def _task_file_notes(run: RunFolder) -> Markup:
     if run.tasks is None:
-        return missing(f"No task records: {TASKS_FILE} does not exist; task counts and times are "
-                       "not available.")
+        return missing(f"No task records: {TASK_LOG_FILE} does not exist; task counts and times "
+                       "are not available.")
     body = Markup()
     if not run.tasks:
-        body += missing(f"{TASKS_FILE} holds no task of this run yet.")
+        body += missing(f"{TASK_LOG_FILE} holds no task of this run yet.")
     if run.earlier_runs:
-        body += para(f"{TASKS_FILE} also holds the tasks of {run.earlier_runs} earlier run(s) of "
-                     "this folder; only this run's are shown.")
+        body += para(f"{TASK_LOG_FILE} also holds the tasks of {run.earlier_runs} earlier run(s) "
+                     "of this folder; only this run's are shown.")
     if run.bad_task_lines:
-        body += missing(f"{run.bad_task_lines} unreadable line(s) of {TASKS_FILE} skipped.")
+        body += missing(f"{run.bad_task_lines} unreadable line(s) of {TASK_LOG_FILE} skipped.")
     return body
 
 
@@ -295,7 +295,7 @@ def workers_section(run: RunFolder, images: Images) -> Markup:
     """A Gantt chart of the tasks per worker, coloured by stage, and each worker's busy share."""
     if not run.tasks:
         what = "does not exist" if run.tasks is None else "holds no task of this run yet"
-        return missing(f"No worker utilisation: {TASKS_FILE} {what}.")
+        return missing(f"No worker utilisation: {TASK_LOG_FILE} {what}.")
     use = worker_use(run.tasks)
     stages = list(dict.fromkeys(r.stage for r in run.tasks))
     src = images.add("workers.png", figures.worker_gantt(run.tasks, use, stages))

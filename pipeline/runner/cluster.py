@@ -1,4 +1,5 @@
-"""Where tasks run: a LocalCluster sized to the machine, an existing scheduler, or this process.
+"""Where tasks run: a LocalCluster sized to the machine (``pipeline.cluster_sizing``), an
+existing scheduler, or this process.
 
 Every worker gets the ``WorkerSetup`` plugin, also workers that join later (adaptive scaling,
 workers added to an external cluster): Dask's nanny starts worker processes with
@@ -13,24 +14,14 @@ import importlib.util
 import logging
 import os
 from collections.abc import Iterator
-from dataclasses import dataclass
 
 from distributed.diagnostics.plugin import WorkerPlugin
 
+from pipeline.cluster_sizing import SYNCHRONOUS, local_sizing, usable_cpus
 from pipeline.config import TLS_FIELDS, ClusterSection
 from pipeline.runner.execute import SchedulerLost
 
 log = logging.getLogger(__name__)
-
-SYNCHRONOUS = "synchronous"
-_MEMORY_PER_WORKER = 3 << 30   # bytes a worker needs at least, for sizing LocalClusters
-
-
-def usable_cpus() -> int:
-    """CPUs this process may run on (affinity and cgroup limits included)."""
-    from dask.system import CPU_COUNT
-
-    return int(CPU_COUNT)
 
 
 class WorkerSetup(WorkerPlugin):
@@ -61,41 +52,6 @@ def workers_per_host(client) -> int:
     for w in client.scheduler_info().get("workers", {}).values():
         hosts[w.get("host", "")] = hosts.get(w.get("host", ""), 0) + 1
     return max(hosts.values(), default=1)
-
-
-@dataclass(frozen=True)
-class LocalSizing:
-    """Worker processes, task slots per worker and torch threads per worker of a LocalCluster."""
-
-    n_workers: int
-    threads_per_worker: int
-    torch_threads: int
-
-
-def task_torch_threads(cluster: ClusterSection, torch_threads: int) -> int:
-    """torch threads a task gets when it runs on this machine: ``model.torch_threads`` when set,
-    else all CPUs (synchronous) or the CPUs shared out as for a LocalCluster (``local_sizing``;
-    an external cluster's workers share out their own hosts' CPUs the same way)."""
-    if torch_threads:
-        return int(torch_threads)
-    if cluster.scheduler_address == SYNCHRONOUS:
-        return usable_cpus()
-    return local_sizing(cluster, 0).torch_threads
-
-
-def local_sizing(cluster: ClusterSection, torch_threads: int, cpus: int | None = None,
-                 memory_bytes: int | None = None) -> LocalSizing:
-    """Size a LocalCluster: ``n_workers`` 0 means one worker per CPU, at most one per 3 GB of
-    memory; torch threads (``model.torch_threads``, 0 = share the CPUs out) per worker."""
-    import psutil
-
-    cpus = cpus or usable_cpus()
-    memory_bytes = memory_bytes or psutil.virtual_memory().total
-    workers = cluster.n_workers or max(1, min(cpus // cluster.threads_per_worker,
-                                              memory_bytes // _MEMORY_PER_WORKER))
-    most = max(workers, cluster.adapt_max or 0)
-    threads = torch_threads or max(1, cpus // (most * cluster.threads_per_worker))
-    return LocalSizing(int(workers), cluster.threads_per_worker, int(threads))
 
 
 def dashboard_address(cluster: ClusterSection) -> str | None:

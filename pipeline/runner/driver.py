@@ -42,15 +42,18 @@ from pipeline.disk import (RunFolderError, check_run_folder, disk_error_message,
                            is_disk_error, refuse_url, run_bytes_estimate, warn_if_short_of_space)
 from pipeline.georef import check_scene_in_crs
 from pipeline.io.atomic import write_text_atomic
+from pipeline.run_folder import (CONFIG_FILE, DSM_FILE, ORTHO_FILE, ORTHO_GAINS, RASTER_DIR,
+                                 REPORT_FILE, RUN_STATE_FILE, TASK_LOG_FILE, WORK_DIR,
+                                 driver_alive, raster_products, read_run_state, read_tile_plan,
+                                 tile_keys_path, tile_path)
+from pipeline.run_status import stage_totals
 from pipeline.runner import cluster as clusters
 from pipeline.runner import plan as planning
 from pipeline.runner import raster_stages
 from pipeline.runner.execute import (DependencyFailed, Outcome, Progress, SchedulerLost,
                                      run_in_process, run_on_dask)
-from pipeline.runner.tasks import TASK_LOG_FILE, RunContext, TaskReport
-from pipeline.runner.tileplan import (DSM_FILE, GAINS_KEY, MOSAIC_KEY, ORTHO_FILE, ORTHO_GAINS,
-                                     RASTER_DIR, REPORT_FILE, raster_products, read_tile_plan,
-                                     stage_totals, tile_keys_path, tile_path)
+from pipeline.runner.raster_stages import GAINS_KEY, MOSAIC_KEY
+from pipeline.runner.tasks import RunContext, TaskReport
 from pipeline.scene import Scene
 from pipeline.sizing import describe_sizing, resolve_max_size
 from pipeline.store import STAGE_NAMES, FailureRecord, RunStore
@@ -59,9 +62,6 @@ from tiling import ProductFrame, crs_ground_frame, ground_frame_from_cameras
 
 log = logging.getLogger("d2hc.run")
 
-RUN_STATE_FILE = "run.json"
-CONFIG_FILE = "config.yaml"
-WORK_DIR = "work"
 # Exit statuses of ``d2hc run`` (also in the command's help).
 EXIT_COMPLETE, EXIT_CRASHED, EXIT_USAGE, EXIT_INCOMPLETE = 0, 1, 2, 3
 
@@ -109,30 +109,6 @@ class RunSummary:
 
 
 # --- preparing the run folder -------------------------------------------------------------------
-
-def read_run_state(out: str | os.PathLike) -> dict | None:
-    """``OUT/run.json`` (state, pid, host, times), or None before the first run."""
-    path = Path(out) / RUN_STATE_FILE
-    try:
-        return json.loads(path.read_text())
-    except FileNotFoundError:
-        return None
-    except ValueError as exc:
-        raise ValueError(f"{path}: unreadable run state ({exc})") from exc
-
-
-def driver_alive(state: dict | None) -> bool:
-    """True when ``state`` says running and its driver process still exists on this host."""
-    if not state or state.get("state") != "running" or state.get("host") != socket.gethostname():
-        return False
-    try:
-        os.kill(int(state["pid"]), 0)
-    except (ProcessLookupError, ValueError, KeyError):
-        return False
-    except PermissionError:
-        return True
-    return True
-
 
 def _write_run_state(out: Path, state: dict) -> None:
     """``OUT/run.json``; on a full disk only logged (the error that filled it is the one to tell),

@@ -16,8 +16,8 @@ import uuid
 from collections.abc import Sequence
 
 from pipeline.runner import raster_stages, stages
+from pipeline.runner.raster_stages import GAINS_KEY, MOSAIC_KEY
 from pipeline.runner.tasks import RunContext, Task
-from pipeline.runner.tileplan import GAINS_KEY, MOSAIC_KEY
 from pipeline.scene import Scene
 
 

@@ -29,12 +29,11 @@ import numpy as np
 
 from pipeline.disk import is_disk_error
 from pipeline.io.atomic import write_arrays_atomic
+from pipeline.run_folder import (COVERAGE, DSM_FILE, DSM_FILLED, DSM_PREVIEW, ORTHO_FILE,
+                                 ORTHO_GAINS, ORTHO_PREVIEW, RASTER_DIR, TilePlan, block_path,
+                                 read_tile_plan, tile_path)
 from pipeline.runner.stages import task_report, worker_scene
 from pipeline.runner.tasks import RunContext, TaskReport
-from pipeline.runner.tileplan import (COVERAGE, DSM_FILE, DSM_FILLED, DSM_PREVIEW, GAINS_KEY,
-                                     MOSAIC_KEY, ORTHO_FILE, ORTHO_GAINS, ORTHO_PREVIEW,
-                                     RASTER_DIR, TilePlan, block_path, read_tile_plan,
-                                     tile_path)
 from pipeline.store import RunStore
 from tiling import assign_views_to_tiles
 from tiling.raster import RasterGrid
@@ -43,6 +42,10 @@ log = logging.getLogger(__name__)
 
 DSM_NODATA = -9999.0
 PREVIEW_MAX_PX = 2048
+MOSAIC_KEY = "mosaic"
+"""Key of the dsm and ortho stages' whole-scene raster (their other keys are tile ids)."""
+GAINS_KEY = "gains"
+"""Key of the ortho stage's exposure gains of the whole scene (before its tiles)."""
 
 
 def raster_plan(ctx: RunContext) -> TilePlan:

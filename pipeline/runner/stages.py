@@ -36,8 +36,8 @@ from pipeline.fingerprint import config_fingerprint, scene_fingerprint
 from pipeline.runner.tasks import RunContext, TaskReport
 from pipeline.inference import relative_depth_step
 from pipeline.io.atomic import write_arrays_atomic
-from pipeline.runner.tileplan import (RASTER_DIR, TILE_DIR, TileEntry, TilePlan, raster_products,
-                                     tile_keys_path, tile_path, write_tile_plan)
+from pipeline.run_folder import (RASTER_DIR, TILE_DIR, TileEntry, TilePlan, raster_products,
+                                 tile_keys_path, tile_path, write_tile_plan)
 from pipeline.scene import Scene
 from pipeline.store import RunStore
 from tiling import (GroundFrame, TileGrid, align_grid, assign_views_to_tiles, ground_bounds,

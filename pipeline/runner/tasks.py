@@ -10,10 +10,6 @@ from dataclasses import dataclass, field
 from pipeline.config import RunConfig
 from tiling.product_frame import ProductFrame
 
-TASK_LOG_FILE = "tasks.jsonl"
-"""``OUT/tasks.jsonl``: one ``TaskReport`` per line as JSON (its fields plus
-``run_started_unix``), appended by the driver as tasks finish; the report's timeline."""
-
 
 @dataclass(frozen=True)
 class RunContext:

@@ -16,9 +16,10 @@ import pytest
 from PIL import Image
 
 from pipeline import cli
-from pipeline.report import FILES_DIR, NoRunError, write_report
+from pipeline.report import NoRunError, write_report
 from pipeline.report import inputs
 from pipeline.report.inputs import TaskRecord, coverage_stats, latest_run, read_task_records
+from pipeline.run_folder import REPORT_FILES_DIR
 from pipeline.store import FINGERPRINT_NAMES, STAGE_NAMES, RunStore
 
 V, H, W = 5, 40, 50                      # 2000 pixels per view
@@ -164,7 +165,7 @@ def test_complete_run_report(tmp_path):
         with Image.open(file) as image:
             assert image.format == "PNG"
             image.verify()
-    assert sorted(p.name for p in (out / FILES_DIR).iterdir()) == sorted(
+    assert sorted(p.name for p in (out / REPORT_FILES_DIR).iterdir()) == sorted(
         Path(s).name for s in page.images)
     assert "could not be built" not in text
     for anchor in ("ortho", "dsm", "coverage", "filter", "views", "workers", "quality"):
@@ -219,10 +220,10 @@ def test_partial_run_says_what_is_missing(tmp_path):
 def test_rewrite_drops_images_of_inputs_now_gone(tmp_path):
     out = make_run(tmp_path / "out")
     write_report(out)
-    assert (out / FILES_DIR / "ortho.png").is_file()
+    assert (out / REPORT_FILES_DIR / "ortho.png").is_file()
     (out / "ortho.png").unlink()
     text = write_report(out).read_text()
-    assert not (out / FILES_DIR / "ortho.png").exists()
+    assert not (out / REPORT_FILES_DIR / "ortho.png").exists()
     assert "ortho.png does not exist" in _section(text, "ortho")
 
 

@@ -9,10 +9,10 @@ import pytest
 
 from configs import preset_path
 from configs.loader import ConfigError
+from pipeline.cluster_sizing import local_sizing
 from pipeline.commands.run import cluster_overrides, parse_adapt
 from pipeline.config import STAGE_SECTIONS, RunConfig, load_run_config, stage_config
 from pipeline.fingerprint import config_fingerprint
-from pipeline.runner.cluster import local_sizing
 from pipeline.store import FINGERPRINT_NAMES
 
 

@@ -17,8 +17,8 @@ from pipeline.io.las import read_las
 from pipeline.io.ply import read_ply
 from pipeline.product_eval import evaluate_dsm
 from pipeline.readers import read_scene
+from pipeline.run_folder import read_tile_plan
 from pipeline.runner import run_pipeline
-from pipeline.runner.tileplan import read_tile_plan
 from pipeline.store import RunStore
 from pipeline.runner.true_depth import seed_true_depth
 from run_helpers import run_config

@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 
 from pipeline.cli import main
+from pipeline.run_status import run_status
 from pipeline.runner import run_pipeline
-from pipeline.runner.status import run_status
 from pipeline.store import IncompatibleStoreError
 from run_helpers import run_args, run_config, store_arrays
 

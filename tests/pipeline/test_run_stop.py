@@ -12,7 +12,7 @@ import sys
 import time
 
 from pipeline.cli import main
-from pipeline.runner.status import run_status
+from pipeline.run_status import run_status
 from run_helpers import run_args
 
 

@@ -12,8 +12,8 @@ import pytest
 
 from pipeline.io.ply import read_ply
 from pipeline.io.ply_merge import read_ply_header
+from pipeline.run_folder import read_tile_plan, tile_path
 from pipeline.runner import run_pipeline
-from pipeline.runner.tileplan import read_tile_plan, tile_path
 from run_helpers import run_config
 
 SYNC = "cluster.scheduler_address=synchronous"

@@ -11,8 +11,8 @@ import time
 import pytest
 
 from configs.loader import to_dict
-from pipeline.runner.status import format_status, run_status
-from pipeline.runner.tasks import TASK_LOG_FILE
+from pipeline.run_folder import TASK_LOG_FILE
+from pipeline.run_status import format_status, run_status
 from pipeline.store import FINGERPRINT_NAMES, RunStore
 from run_helpers import run_config
 

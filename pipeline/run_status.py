@@ -7,6 +7,9 @@ that stage's tasks finished in this run (``OUT/tasks.jsonl``). A stage's remaini
 remaining keys at that rate; the run's is the sum over the stages (they share the slots; infer
 on GPU workers has slots of its own and overlaps filter, so the longer of the two counts).
 Stages that have no finished task in this run yet are named instead of estimated.
+
+Outside ``pipeline.runner`` (it reads the folder through ``pipeline.run_folder``), so that the
+run report, which the runner's last stage writes, can show it.
 """
 
 from __future__ import annotations
@@ -18,9 +21,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from pipeline.runner.driver import driver_alive, read_run_state
-from pipeline.runner.tasks import TASK_LOG_FILE
-from pipeline.runner.tileplan import read_tile_plan, stage_totals
+from pipeline.run_folder import (TASK_LOG_FILE, TilePlan, driver_alive, read_run_state,
+                                 read_tile_plan)
 from pipeline.store import STAGES, FailureRecord, RunStore
 
 _SCHEDULER_THREADS = re.compile(r"(\d+) workers, (\d+) threads")
@@ -53,6 +55,20 @@ class RunStatus:
     eta_unknown: tuple[str, ...] = ()
     """Stages whose remaining time is not known yet (not started): not in ``eta_s``."""
     error: str | None = None
+
+
+def stage_totals(num_views: int, plan: TilePlan | None, config: dict) -> dict[str, int | None]:
+    """Keys each stage has when complete (None: not known before the tile stage).
+
+    ``config`` is the run's resolved config as a dict (``RunStore.config``). When on, the dsm
+    stage has a key per tile plus the mosaic, the ortho stage also the gains; else none.
+    """
+    rasters = None if plan is None else (len(plan.tiles) if plan.raster is not None else 0)
+    ortho_on = config.get("ortho", {}).get("enabled", True)
+    return {"infer": num_views, "filter": num_views, "tile": 1,
+            "fuse": None if plan is None else len(plan.tiles), "merge": 1,
+            "dsm": rasters and rasters + 1, "ortho": rasters and (rasters + 2 if ortho_on else 0),
+            "report": 1}
 
 
 def run_task_lines(out: Path, started_unix: float | None) -> list[dict]:
