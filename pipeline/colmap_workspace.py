@@ -32,9 +32,10 @@ import os
 from collections.abc import Sequence
 from pathlib import Path
 
-import cv2
 import numpy as np
 
+from pipeline.image_io import write_image
+from pipeline.io.atomic import atomic_folder, atomic_write, write_text_atomic
 from pipeline.pycolmap_import import pycolmap
 from pipeline.scene import View
 
@@ -50,7 +51,7 @@ def write_colmap_array(path: str | os.PathLike, array: np.ndarray) -> None:
     if array.ndim != 3:
         raise ValueError(f"{path}: COLMAP arrays are (H, W) or (H, W, C), got {array.shape}")
     height, width, channels = array.shape
-    with open(path, "wb") as f:
+    with atomic_write(path) as f:
         f.write(f"{width}&{height}&{channels}&".encode())
         f.write(np.ascontiguousarray(array.transpose(2, 0, 1)).tobytes())
 
@@ -123,7 +124,7 @@ def write_dense_workspace(out_dir: str | os.PathLike, views: Sequence[View],
     if not (len(views) == len(depths) == len(normals) == len(images)):
         raise ValueError(f"{out}: need one depth, normal map and image per view, got "
                          f"{len(views)} views, {len(depths)}, {len(normals)}, {len(images)}")
-    for sub in ("images", "sparse", f"{STEREO}/depth_maps", f"{STEREO}/normal_maps"):
+    for sub in ("images", f"{STEREO}/depth_maps", f"{STEREO}/normal_maps"):
         (out / sub).mkdir(parents=True, exist_ok=True)
     rec = pycolmap.Reconstruction()
     names = []
@@ -134,8 +135,7 @@ def write_dense_workspace(out_dir: str | os.PathLike, views: Sequence[View],
                              f"{depth.shape}, normals {normal.shape}, image {image.shape}")
         name = image_file_name(view)
         names.append(name)
-        if not cv2.imwrite(str(out / "images" / name), np.ascontiguousarray(image[..., ::-1])):
-            raise ValueError(f"{out / 'images' / name}: cannot write the image")
+        write_image(out / "images" / name, image)
         write_colmap_array(out / STEREO / "depth_maps" / f"{name}.{INPUT_TYPE}.bin",
                            np.where(np.isfinite(depth) & (depth > 0), depth, 0))
         write_colmap_array(out / STEREO / "normal_maps" / f"{name}.{INPUT_TYPE}.bin", normal)
@@ -162,7 +162,9 @@ def write_dense_workspace(out_dir: str | os.PathLike, views: Sequence[View],
         for j, k in zip(image_of[rows].tolist(), keypoint_of[rows].tolist()):
             track.add_element(j + 1, k)
         rec.add_point3D(points[p], track)
-    rec.write_binary(str(out / "sparse"))
-    (out / STEREO / "fusion.cfg").write_text("".join(f"{n}\n" for n in names))
-    (out / STEREO / "patch-match.cfg").write_text("".join(f"{n}\n__auto__, 20\n" for n in names))
+    with atomic_folder(out / "sparse") as sparse:
+        rec.write_binary(str(sparse))
+    write_text_atomic(out / STEREO / "fusion.cfg", "".join(f"{n}\n" for n in names))
+    write_text_atomic(out / STEREO / "patch-match.cfg",
+                      "".join(f"{n}\n__auto__, 20\n" for n in names))
     return out

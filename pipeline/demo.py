@@ -108,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
               f"recall {row['recall']:.3f}, F-score {row['f_score']:.3f}")
     print(f"  mean distance: accuracy {metrics['accuracy_mean']:.3f} m, "
           f"completeness {metrics['completeness_mean']:.3f} m")
-    (run_dir / "demo_metrics.json").write_text(json.dumps(metrics, indent=1))
+    write_text_atomic(run_dir / "demo_metrics.json", json.dumps(metrics, indent=1))
     quality = {"cloud": metrics}
     if (run_dir / "dsm.tif").is_file():
         dsm = quality["dsm"] = evaluate_dsm(run_dir / "dsm.tif", scene / "gt_points.ply")

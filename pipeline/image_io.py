@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 from PIL import Image
 
-from pipeline.io.atomic import write_bytes_atomic
+from pipeline.io.atomic import atomic_path, write_bytes_atomic
 from pipeline.io.pfm import read_pfm
 from pipeline.scene import ImageTransform, View
 
@@ -114,14 +114,16 @@ def read_depth_gt(view: View) -> np.ndarray | None:
 
 
 def write_image(path: str | os.PathLike, rgb: np.ndarray, jpeg_quality: int = 95) -> None:
-    """Write (H, W, 3) uint8 RGB; the suffix picks the format. ValueError naming the file."""
+    """Write (H, W, 3) uint8 RGB, atomically; the suffix picks the format. ValueError naming
+    the file."""
     rgb = np.asarray(rgb)
     if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
         raise ValueError(f"{path}: expected (H, W, 3) uint8 RGB, got {rgb.shape} {rgb.dtype}")
     params = [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality] if Path(path).suffix.lower() in (
         ".jpg", ".jpeg") else []
-    if not cv2.imwrite(str(path), np.ascontiguousarray(rgb[..., ::-1]), params):
-        raise ValueError(f"{path}: cannot write image")
+    with atomic_path(path) as tmp:  # keeps the suffix, from which OpenCV picks the format
+        if not cv2.imwrite(str(tmp), np.ascontiguousarray(rgb[..., ::-1]), params):
+            raise ValueError(f"{path}: cannot write image")
 
 
 def write_png(path: str | os.PathLike, image) -> None:

@@ -29,7 +29,6 @@ import shutil
 import socket
 import time
 import traceback
-import uuid
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -38,7 +37,7 @@ import numpy as np
 import zarr
 from zarr.codecs import Crc32cCodec, ZstdCodec
 
-from pipeline.io.atomic import write_text_atomic
+from pipeline.io.atomic import atomic_folder, remove_folder, write_text_atomic
 
 STORE_FORMAT = 1
 _KEY = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
@@ -224,21 +223,19 @@ class RunStore:
         self.path.mkdir(parents=True, exist_ok=True)
         for stale in ("done", "failures"):  # markers of a store that was deleted
             shutil.rmtree(self.path / stale, ignore_errors=True)
-        tmp = self.path / f".store.zarr.{uuid.uuid4().hex}.tmp"
         attrs = {"d2hc_run_store": STORE_FORMAT, "num_views": int(num_views), "height": int(height),
                  "width": int(width), "config": config,
                  "stages": {s.name: {n: fingerprints[n] for n in s.inputs} for s in STAGES}}
-        group = zarr.open_group(tmp, mode="w-", zarr_format=3, attributes=attrs)
-        for spec in ARRAYS:
-            item = (int(height), int(width)) if spec.item_shape is None else spec.item_shape
-            group.create_array(spec.name, shape=(int(num_views), *item), chunks=(1, *item),
-                               dtype=spec.dtype, fill_value=spec.fill_value,
-                               compressors=[ZstdCodec(level=3), Crc32cCodec()],
-                               attributes={"stage": spec.stage})
         try:
-            os.rename(tmp, self.zarr_path)
-        except OSError:  # another driver created it first
-            shutil.rmtree(tmp, ignore_errors=True)
+            with atomic_folder(self.zarr_path, replace=False) as tmp:
+                group = zarr.open_group(tmp, mode="w-", zarr_format=3, attributes=attrs)
+                for spec in ARRAYS:
+                    item = (int(height), int(width)) if spec.item_shape is None else spec.item_shape
+                    group.create_array(spec.name, shape=(int(num_views), *item), chunks=(1, *item),
+                                       dtype=spec.dtype, fill_value=spec.fill_value,
+                                       compressors=[ZstdCodec(level=3), Crc32cCodec()],
+                                       attributes={"stage": spec.stage})
+        except FileExistsError:  # another driver created it first
             if not (self.zarr_path / "zarr.json").exists():
                 raise
 
@@ -337,11 +334,7 @@ class RunStore:
                     + f" (--restart-from {stage} would keep stale {invalid[0]} results)")
         for name in STAGE_NAMES[start:]:
             for kind in ("done", "failures"):
-                folder = self.path / kind / name
-                if folder.exists():
-                    trash = self.path / kind / f".{name}.{uuid.uuid4().hex}.trash"
-                    os.rename(folder, trash)  # atomic: the stage is cleared all at once
-                    shutil.rmtree(trash)
+                remove_folder(self.path / kind / name)  # the stage is cleared all at once
         group = self._open_group()
         if fingerprints is not None:
             stages = self.recorded_fingerprints()

@@ -24,10 +24,9 @@ to validate.
 
 from __future__ import annotations
 
-import contextlib
 import os
 import re
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Literal
 
@@ -38,7 +37,7 @@ from rasterio.enums import ColorInterp
 from rasterio.errors import CRSError
 from rio_cogeo.cogeo import cog_validate
 
-from pipeline.io.atomic import temporary_name
+from pipeline.io.atomic import atomic_path
 from tiling.raster import RasterGrid
 
 FRAME_TAG = "D2HC_FRAME"
@@ -54,27 +53,6 @@ _RESAMPLINGS = OverviewResampling.__args__
 _TAG_KEY = re.compile(r"^[A-Za-z_][A-Za-z0-9_.-]*$")
 _GDAL_TAGS = ("AREA_OR_POINT",)
 _DTYPES = ("uint8", "uint16", "int16", "uint32", "int32", "float32", "float64")
-
-
-@contextlib.contextmanager
-def _staged(path: Path) -> Iterator[Path]:
-    """Yield a unique temporary sibling of ``path``; on success fsync it and rename it over
-    ``path``. On any error the temporary file (and any side file GDAL made next to it) is
-    removed and ``path`` is untouched."""
-    tmp = temporary_name(path)
-    try:
-        yield tmp
-        fd = os.open(tmp, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-        os.replace(tmp, path)
-    finally:
-        with os.scandir(tmp.parent) as entries:  # tmp's name holds a fresh uuid: only ours
-            leftovers = [Path(e.path) for e in entries if e.name.startswith(tmp.name)]
-        for leftover in leftovers:
-            leftover.unlink(missing_ok=True)
 
 
 def _bands(data, grid: RasterGrid, path: Path) -> np.ndarray:
@@ -157,7 +135,7 @@ def write_cog(path: str | os.PathLike, data, grid: RasterGrid, crs_wkt: str | No
                    blocksize=BLOCK_SIZE, compress="DEFLATE", predictor="YES",
                    overview_resampling=overview_resampling.upper(), bigtiff="IF_SAFER")
     colours = _colour_interpretation(array)
-    with _staged(path) as tmp:
+    with atomic_path(path, side_files=True) as tmp:  # GDAL may add an .aux.xml beside it
         with rasterio.open(tmp, "w", **profile) as dst:
             dst.write(array)
             if colours is not None:

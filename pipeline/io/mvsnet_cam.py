@@ -23,6 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.io.atomic import write_text_atomic
+
 DEFAULT_DEPTH_NUM = 192
 
 
@@ -116,14 +118,14 @@ def check_camera(K: np.ndarray, cam_from_world: np.ndarray, where: str,
 
 def write_cam_file(path: str | os.PathLike, cam_from_world: np.ndarray, K: np.ndarray,
                    depth_min: float, depth_max: float, depth_num: int = 192) -> None:
-    """Write a cam file with all four depth numbers (BlendedMVS style)."""
+    """Write a cam file with all four depth numbers (BlendedMVS style), atomically."""
     interval = (depth_max - depth_min) / max(depth_num - 1, 1)
     rows = ["extrinsic"]
     rows += [" ".join(f"{v:.17g}" for v in row) for row in np.asarray(cam_from_world)]
     rows += ["", "intrinsic"]
     rows += [" ".join(f"{v:.17g}" for v in row) for row in np.asarray(K)]
     rows += ["", f"{depth_min:.17g} {interval:.17g} {depth_num:d} {depth_max:.17g}", ""]
-    Path(path).write_text("\n".join(rows))
+    write_text_atomic(path, "\n".join(rows))
 
 
 def read_pair_file(path: str | os.PathLike) -> dict[int, list[tuple[int, float]]]:
@@ -169,10 +171,11 @@ def _check_pair_entry(path: Path, ref: int, pairs: list[tuple[int, float]], earl
 
 
 def write_pair_file(path: str | os.PathLike, pairs: dict[int, list[tuple[int, float]]]) -> None:
-    """Write ``pair.txt`` from {ref id: [(src id, score), ...]} in ascending ref order."""
+    """Write ``pair.txt`` from {ref id: [(src id, score), ...]} in ascending ref order,
+    atomically."""
     rows = [str(len(pairs))]
     for ref in sorted(pairs):
         rows.append(str(ref))
         srcs = pairs[ref]
         rows.append(" ".join([str(len(srcs))] + [f"{s} {score:.6g}" for s, score in srcs]))
-    Path(path).write_text("\n".join(rows) + "\n")
+    write_text_atomic(path, "\n".join(rows) + "\n")

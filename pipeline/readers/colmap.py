@@ -22,6 +22,7 @@ from pathlib import Path, PurePosixPath
 
 import numpy as np
 
+from pipeline.io.atomic import write_text_atomic
 from pipeline.pycolmap_import import pycolmap
 from pipeline.scene import Scene, View
 from pipeline.sfm.workspace import read_georeference
@@ -158,7 +159,7 @@ def _undistort(model_dir: Path, image_dir: Path, work_dir: Path) -> tuple[Path, 
             pycolmap.undistort_images(str(out), str(model_dir), str(image_dir))
         except (ValueError, RuntimeError) as exc:
             raise ValueError(f"{model_dir}: undistorting into {out} failed ({exc})") from exc
-        marker.write_text(json.dumps(source))
+        write_text_atomic(marker, json.dumps(source))
     return out / "sparse", out / "images"
 
 

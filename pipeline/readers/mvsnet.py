@@ -58,6 +58,8 @@ def _image_files(root: Path, layout: MVSNetLayout) -> dict[int, Path]:
     for path in sorted((root / layout.image_dir).iterdir()):
         if path.suffix.lower() not in IMAGE_SUFFIXES or not path.is_file():
             continue
+        if path.name.startswith("."):  # hidden: a temporary a killed writer left (io.atomic)
+            continue
         if layout.ignore_suffix and path.stem.endswith(layout.ignore_suffix):
             continue
         if not path.stem.isdigit():

@@ -34,7 +34,7 @@ from PIL import Image, ImageOps
 
 from pipeline.georef import (fit_ground_similarity, kilometre_offset, lonlat_to_crs,
                              position_residuals, utm_crs)
-from pipeline.io.atomic import write_text_atomic
+from pipeline.io.atomic import atomic_folder, atomic_path, write_text_atomic
 from pipeline.pycolmap_import import pycolmap
 from pipeline.sfm.photos import PhotoFolder, camera_groups, scan_photos
 from pipeline.sfm.workspace import (DATABASE_FILE, IMAGES_DIR, MAPPING_DIR, MODEL_DIR,
@@ -104,7 +104,7 @@ class SfmResult:
 # --- steps ----------------------------------------------------------------------------------------
 def write_copies(photos: PhotoFolder, images_dir: Path, max_size_px: int) -> None:
     """Upright copies at ``max_size_px`` (never upscaled), EXIF kept with orientation 1; a copy
-    already there is kept (each is written to a temporary name, then renamed)."""
+    already there is kept (each written atomically)."""
     images_dir.mkdir(parents=True, exist_ok=True)
     for photo in photos.photos:
         target = images_dir / photo.name
@@ -120,10 +120,9 @@ def write_copies(photos: PhotoFolder, images_dir: Path, max_size_px: int) -> Non
         if scale < 1:
             size = (max(1, round(upright.width * scale)), max(1, round(upright.height * scale)))
             upright = upright.resize(size, Image.Resampling.LANCZOS)
-        partial = target.with_name(f".{target.name}.{os.getpid()}.partial")
         fmt = "JPEG" if target.suffix.lower() in (".jpg", ".jpeg") else None
-        upright.save(partial, format=fmt, quality=95, exif=exif.tobytes())
-        partial.replace(target)
+        with atomic_path(target) as tmp:   # keeps the suffix, from which PIL picks other formats
+            upright.save(tmp, format=fmt, quality=95, exif=exif.tobytes())
 
 
 def extract_features(photos: PhotoFolder, workspace: Path, options: SfmOptions) -> None:
@@ -363,16 +362,10 @@ def _start_afresh_if_settings_changed(workspace: Path, options: SfmOptions) -> N
 
 
 def _write_model(rec: "pycolmap.Reconstruction", folder: Path) -> None:
-    """``rec`` as binary files in ``folder``, replacing what was there in one rename."""
+    """``rec`` as binary files in ``folder``, replacing what was there (``atomic_folder``)."""
     folder.parent.mkdir(parents=True, exist_ok=True)
-    partial = folder.with_name(f".{folder.name}.{os.getpid()}.partial")
-    if partial.exists():
-        shutil.rmtree(partial)
-    partial.mkdir()
-    rec.write_binary(str(partial))
-    if folder.exists():
-        shutil.rmtree(folder)
-    partial.rename(folder)
+    with atomic_folder(folder) as partial:
+        rec.write_binary(str(partial))
 
 
 def _previous(workspace: Path, photos: PhotoFolder, options: SfmOptions) -> SfmResult | None:

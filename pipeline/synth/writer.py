@@ -36,6 +36,7 @@ import open3d as o3d
 
 from configs.loader import to_dict
 from pipeline.image_io import write_image
+from pipeline.io.atomic import atomic_path, write_text_atomic
 from pipeline.io.mvsnet_cam import write_cam_file, write_pair_file
 from pipeline.io.pfm import write_pfm
 from pipeline.synth.config import SceneParams, SynthConfig, sample_scene_params
@@ -143,11 +144,12 @@ def synthesize_scene(out_dir: str | Path, num_views: int, size: tuple[int, int] 
     cloud = o3d.t.geometry.PointCloud()
     cloud.point.positions = o3d.core.Tensor(gt_points)
     cloud.point.colors = o3d.core.Tensor(gt_colors)
-    if not o3d.t.io.write_point_cloud(str(out / GT_POINTS_FILE), cloud):
-        raise ValueError(f"{out / GT_POINTS_FILE}: cannot write the point cloud")
+    with atomic_path(out / GT_POINTS_FILE) as tmp:  # .ply kept: Open3D picks the format from it
+        if not o3d.t.io.write_point_cloud(str(tmp), cloud):
+            raise ValueError(f"{out / GT_POINTS_FILE}: cannot write the point cloud")
 
     meta = _metadata(scene, size, sampler.voxel_m, gt_points, len(tie_world), len(point_idx))
-    (out / META_FILE).write_text(json.dumps(meta, indent=1))
+    write_text_atomic(out / META_FILE, json.dumps(meta, indent=1))
     log.info("synth: wrote %s (%d GT points)", out, len(gt_points))
     return out
 

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import json
 import logging
-import shutil
 from pathlib import Path
 
+from pipeline.io.atomic import atomic_folder, remove_leftovers, write_text_atomic
 from pipeline.readers import read_scene
 from pipeline.scene import Scene
 from pipeline.training.config import SceneFolders, SynthData
@@ -21,16 +21,15 @@ def synth_scene(cache_dir: Path, seed: int, views: int, size: tuple[int, int],
 
     folder = cache_dir / f"synth_{seed:06d}_{views}v_{size[0]}x{size[1]}"
     done = folder / "synth_done.json"
-    if not done.is_file():
-        if folder.exists():
-            shutil.rmtree(folder)      # a half-written scene from an interrupted run
+    if not done.is_file():      # absent, or a half-written scene of an older version: replaced
         log.info("generating synthetic scene seed %d (%d views, %dx%d)", seed, views, *size)
-        tmp = folder.with_name(folder.name + ".partial")
-        if tmp.exists():
-            shutil.rmtree(tmp)
-        synthesize_scene(tmp, views, size=size, seed=seed, config=load_synth_config(config_path))
-        tmp.rename(folder)
-        done.write_text(json.dumps({"seed": seed, "views": views, "size": list(size)}))
+        cache_dir.mkdir(parents=True, exist_ok=True)
+        remove_leftovers(folder)   # of an interrupted run (one trainer per cache)
+        with atomic_folder(folder) as tmp:
+            synthesize_scene(tmp, views, size=size, seed=seed,
+                             config=load_synth_config(config_path))
+            write_text_atomic(tmp / done.name,
+                              json.dumps({"seed": seed, "views": views, "size": list(size)}))
     return read_scene(folder)
 
 

@@ -20,6 +20,7 @@ import shutil
 from pathlib import Path
 
 from pipeline.image_io import read_image, write_image
+from pipeline.io.atomic import atomic_path, write_text_atomic
 from pipeline.io.mvsnet_cam import write_cam_file, write_pair_file
 from pipeline.readers.mvsnet import NAMES_FILE
 from pipeline.scene import Scene
@@ -51,11 +52,12 @@ def write_mvsnet_scene(scene: Scene, out_dir: str | os.PathLike, depth_num: int 
         source = Path(view.image_path)
         target = out / "images" / (stem + _image_suffix(source))
         if view.transform is None and source.suffix.lower() in (".jpg", ".jpeg", ".png"):
-            shutil.copyfile(source, target)
+            with atomic_path(target) as tmp:
+                shutil.copyfile(source, tmp)
         else:
             write_image(target, read_image(view), jpeg_quality=jpeg_quality)
         write_cam_file(out / "cams" / f"{stem}_cam.txt", scene.file_cam_from_world(k), view.K,
                        view.depth_min, view.depth_max, depth_num)
     write_pair_file(out / "pair.txt", {k: list(v.neighbors) for k, v in enumerate(scene.views)})
-    (out / NAMES_FILE).write_text(json.dumps(names, indent=1) + "\n")
+    write_text_atomic(out / NAMES_FILE, json.dumps(names, indent=1) + "\n")
     return out
