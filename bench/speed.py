@@ -34,6 +34,7 @@ speeds up the reference.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import shutil
 from pathlib import Path
@@ -75,8 +76,11 @@ PASSES = {
     "today": ["model.passes=single", "model.depth.num_depths=128"],
     "coarse_to_fine D=128": ["model.passes=coarse_to_fine", "model.depth.num_depths=128"],
     "coarse_to_fine D=auto": ["model.passes=coarse_to_fine", "model.depth.num_depths=auto"],
+    "coarse_to_fine D=64": ["model.passes=coarse_to_fine", "model.depth.num_depths=64"],
     "default": [],
 }
+# (a setting that sweeps as an earlier one does, e.g. the default as one of the others at this
+# size, is named and not run again)
 """``--compare passes``: today's default (one sweep at the input size, D=128, the fast path)
 against the coarse-to-fine sweep and the run's current default, each as ``d2hc run``'s
 inferencer runs it (``pipeline.inference.DepthInferencer``)."""
@@ -90,14 +94,23 @@ def bench_passes(args, width: int, height: int, device: torch.device) -> list[di
     from fusion.metrics import depth_metrics
     from pipeline.config import load_run_config
     from pipeline.image_io import read_depth_gt
-    from pipeline.inference import DepthInferencer, scene_view_sampling
+    from pipeline.inference import DepthInferencer, coarse_levels, scene_view_sampling
 
     views = [survey_scene(args.work, width, height, args.sources, seed) for seed in args.seeds]
     common = [f"model.num_source_views={args.sources}", f"model.device={device.type}",
               f"model.precision={args.precision}", f"model.torch_threads={args.threads}"]
-    inferencers, rows = {}, {}
+    inferencers, rows, configs = {}, {}, {}
     for name, settings in PASSES.items():
+        if args.settings and name not in args.settings:
+            continue
         config = load_run_config(None, common + settings).model
+        levels = coarse_levels(config, width, height)
+        config = dataclasses.replace(config, passes="coarse_to_fine" if levels else "single")
+        same = next((other for other, seen in configs.items() if seen == config), None)
+        if same is not None:
+            print(f"{width}x{height}: setting {name!r} is {same!r}", flush=True)
+            continue
+        configs[name] = config
         inferencers[name] = DepthInferencer(config)
         scene, index = views[0]
         first = timed(lambda: inferencers[name].infer(scene, index), device)
@@ -106,11 +119,13 @@ def bench_passes(args, width: int, height: int, device: torch.device) -> list[di
     for _ in range(args.repeats):
         for name, inferencer in inferencers.items():
             scene, index = views[0]
-            rows[name]["warm"].append(timed(lambda: inferencer.infer(scene, index), device))
+            rows[name]["warm"].append(timed(
+                lambda: rows[name].update(last=inferencer.infer(scene, index)[0]), device))
     for name, inferencer in inferencers.items():
         preds, gts = [], []
-        for scene, index in views:
-            preds.append(inferencer.infer(scene, index)[0].ravel())
+        for k, (scene, index) in enumerate(views):
+            depth = rows[name].pop("last") if k == 0 else inferencer.infer(scene, index)[0]
+            preds.append(depth.ravel())
             gts.append(read_depth_gt(scene.views[index]).ravel())
         found = depth_metrics(np.concatenate(preds), np.concatenate(gts))
         rows[name].update({k: float(v) for k, v in found.items() if k.startswith("within")})
@@ -124,8 +139,9 @@ def print_passes(rows: list[dict]) -> None:
     today = {r["size"]: min(r["warm"]) for r in rows if r["setting"] == "today"}
     for r in rows:
         warm = min(r["warm"])
+        ratio = f"**{today[r['size']] / warm:.2f}x**" if r["size"] in today else "(not run)"
         print(f"| {r['size']} | {r['setting']} | {r['D']} | {r['first_s']:.1f} | {warm:.1f} | "
-              f"**{today[r['size']] / warm:.2f}x** | {r['first_s'] / warm:.2f} | "
+              f"{ratio} | {r['first_s'] / warm:.2f} | "
               f"{r['within_0.25pct']:.4f} | {r['within_1pct']:.4f} |")
 
 
@@ -272,6 +288,8 @@ def main() -> None:
     parser.add_argument("--compare", choices=("passes", "precision"), default="passes",
                         help="passes: today's default against coarse-to-fine (PASSES); "
                              "precision: the fp32 eager reference against the fast path")
+    parser.add_argument("--settings", nargs="+", choices=tuple(PASSES), default=None,
+                        help="--compare passes: run only these rows of PASSES (default: all)")
     parser.add_argument("--seeds", type=int, nargs="+", default=[SEED],
                         help="--compare passes: surveys whose central view's depth is scored")
     args = parser.parse_args()

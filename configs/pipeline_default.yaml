@@ -78,9 +78,10 @@ model:
     # none (winner-take-all depth) or parabola (sub-plane depth from the scores around the winner).
     refinement: none
   # Network: single (the paper's one sweep at the input size), coarse_to_fine (the sweep on
-  # the views halved, then a narrow pass at the input size), or auto: coarse_to_fine for views
-  # whose longest side is at least 2 x coarse_to_fine.coarse_size_px (768x576 and up).
-  passes: auto
+  # the views halved, then a narrow pass at the input size: 2.8x faster at 768x576, within
+  # 0.25% 0.009 lower; README, "Coarse to fine"), or auto: coarse_to_fine for views whose
+  # longest side is at least 2 x coarse_to_fine.coarse_size_px (768x576 and up).
+  passes: single
   coarse_to_fine:
     # Depths the narrow pass tests per pixel around the upsampled coarse depth,
     num_hypotheses: 8

@@ -62,6 +62,10 @@ class SweepEngine:
         self.net, self.precision = net, precision
         self._compiled = None
         if compile:
+            # Each engine's graphs are guarded per image size, plane or per-pixel depths and
+            # first or later step; dynamo counts the variants of a function over all engines
+            # of the process (coarse and narrow passes, several sizes): allow them all.
+            torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
             static = dict(dynamic=False)
             self._compiled = {"features": torch.compile(self._autocast_features, **static),
                               "taps": torch.compile(_bilinear_taps, **static),

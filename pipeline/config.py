@@ -147,10 +147,12 @@ class ModelSection:
     """torch intra-op threads per process; 0 = all cores (inside Dask: cores per worker)."""
     planesweep: PlaneSweepConfig = field(default_factory=PlaneSweepConfig)
     """Settings of the plane-sweep estimator (used when estimator = planesweep)."""
-    passes: Literal["auto", "single", "coarse_to_fine"] = "auto"
+    passes: Literal["auto", "single", "coarse_to_fine"] = "single"
     """Network: single (the paper: one sweep at the input size), coarse_to_fine (the sweep on
     the views halved, then a narrow pass at the input size; ``coarse_to_fine``), or auto:
-    coarse_to_fine for views whose longest side is at least 2 x coarse_to_fine.coarse_size_px."""
+    coarse_to_fine for views whose longest side is at least 2 x coarse_to_fine.coarse_size_px.
+    single stays the default until the narrow pass matches its accuracy (README, "Coarse to
+    fine": 2.8x faster at 768x576, within 0.25% 0.009 lower)."""
     coarse_to_fine: CoarseToFineSection = field(default_factory=lambda: CoarseToFineSection())
     """How the two passes are sized."""
     narrow_checkpoint: str | None = None

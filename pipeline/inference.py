@@ -166,6 +166,19 @@ def scene_view_sampling(scene: Scene, index: int, config: ModelSection) -> Depth
                                  view.depth_min, view.depth_max, width, height)
 
 
+def describe_sweep(scene: Scene, index: int, config: ModelSection) -> str:
+    """How view ``index`` is swept, for logs: "D=128 (inverse_depth)", or for the two passes
+    "coarse-to-fine: D=128 (inverse_depth) at 384x288, then 8 depths per pixel at 768x576"."""
+    view = scene.views[index]
+    planes = f"D={scene_view_sampling(scene, index, config).num_depths} ({config.depth.spacing})"
+    levels = coarse_levels(config, view.width, view.height)
+    if not levels:
+        return planes
+    width, height = coarse_size(view.width, view.height, levels)
+    return (f"coarse-to-fine: {planes} at {width}x{height}, then "
+            f"{config.coarse_to_fine.num_hypotheses} depths per pixel at {view.width}x{view.height}")
+
+
 def relative_depth_step(scene: Scene, index: int, config: ModelSection, depth: float) -> float:
     """The relative spacing (step / depth) of view ``index``'s final depth hypotheses at
     ``depth``: the sweep's, with the D it is inferred with (``num_depths``, or what "auto"

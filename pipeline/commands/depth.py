@@ -34,7 +34,8 @@ def colorize(values: np.ndarray, low: float, high: float, colormap: int,
 def run(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
-    from pipeline.inference import DepthInferencer, resolve_estimator
+    from pipeline.image_io import write_png
+    from pipeline.inference import DepthInferencer, describe_sweep, resolve_estimator
     from pipeline.readers import read_scene
 
     overrides = list(args.set or [])
@@ -51,9 +52,9 @@ def run(args: argparse.Namespace) -> int:
     index = scene.index_of(args.view)
     view = scene.views[index]
     inferencer = DepthInferencer(config.model)
-    log.info("view %s: %dx%d, %d source views, D=%s (%s) on %s", view.name, view.width, view.height,
-             min(len(view.neighbors), config.model.num_source_views), config.model.depth.num_depths,
-             config.model.depth.spacing, inferencer.device)
+    log.info("view %s: %dx%d, %d source views, %s on %s", view.name, view.width, view.height,
+             min(len(view.neighbors), config.model.num_source_views),
+             describe_sweep(scene, index, config.model), inferencer.device)
     start = time.perf_counter()
     depth, prob = inferencer.infer(scene, index)
     log.info("inferred in %.2f s", time.perf_counter() - start)
@@ -61,9 +62,9 @@ def run(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     write_pfm(out / f"{view.name}_depth.pfm", depth)
     write_pfm(out / f"{view.name}_prob.pfm", prob)
-    cv2.imwrite(str(out / f"{view.name}_depth.png"),
-                colorize(depth, view.depth_min, view.depth_max, cv2.COLORMAP_TURBO))
-    cv2.imwrite(str(out / f"{view.name}_prob.png"), colorize(prob, 0.0, 1.0, cv2.COLORMAP_VIRIDIS))
+    write_png(out / f"{view.name}_depth.png",     # colorize gives BGR, write_png takes RGB
+              colorize(depth, view.depth_min, view.depth_max, cv2.COLORMAP_TURBO)[..., ::-1])
+    write_png(out / f"{view.name}_prob.png", colorize(prob, 0.0, 1.0, cv2.COLORMAP_VIRIDIS)[..., ::-1])
     print(f"{view.name}: depth {np.percentile(depth, 5):.4g}..{np.percentile(depth, 95):.4g} "
           f"(5-95%), mean probability {prob.mean():.3f}; wrote {out}/{view.name}_{{depth,prob}}.{{pfm,png}}")
     return 0

@@ -25,6 +25,7 @@ from model.narrow import inverse_depth_step, upsample_depth
 from model.network import DHRMVSNet
 from model.precision import cpu_supports_bf16
 from pipeline.checkpoints import DEFAULT_WEIGHTS, load_model, read_checkpoint, save_checkpoint
+from pipeline.io.atomic import write_text_atomic
 from pipeline.training.config import TrainConfig
 from pipeline.training.data import folder_scenes, synth_scene, synth_seeds
 from pipeline.training.samples import SceneSamples, collate
@@ -78,7 +79,8 @@ class NarrowTargets:
 
     def __init__(self, config: TrainConfig, device: torch.device):
         self.narrow = config.narrow
-        path = self.narrow.coarse_checkpoint or DEFAULT_WEIGHTS
+        path = _weights_path(self.narrow.coarse_checkpoint) if self.narrow.coarse_checkpoint \
+            else DEFAULT_WEIGHTS
         net, _ = load_model(path, device)
         self.engine = SweepEngine(net, "fp32")
         self.two_pass = lambda fine: CoarseToFineEngine(self.engine, fine, self.narrow.sampling)
@@ -96,6 +98,15 @@ class NarrowTargets:
         coarse = self.engine.estimate(images, K, batch["cam_from_world"], planes, 1, "parabola")
         centre = upsample_depth(coarse.depth, *batch["images"].shape[-2:])
         return self.narrow.sampling.hypotheses(centre, inverse_depth_step(planes))
+
+
+def _weights_path(path: str) -> Path:
+    """``path``, or when it is relative and not found here, relative to the folder holding
+    ``model/`` (so ``model/weights/d2hc_aerial.pt`` in a preset works from anywhere)."""
+    found = Path(path)
+    if found.is_file() or found.is_absolute():
+        return found
+    return DEFAULT_WEIGHTS.parents[2] / found
 
 
 def _to_tensors(batch: dict, device: torch.device) -> dict[str, torch.Tensor]:
@@ -117,7 +128,7 @@ def train(config: TrainConfig, out_dir: Path, resume: bool = False, max_steps: i
     torch.manual_seed(config.seed)
     net = DHRMVSNet(config.model).to(device)
     if config.init_checkpoint and not resume:
-        start, _ = load_model(config.init_checkpoint, device)
+        start, _ = load_model(_weights_path(config.init_checkpoint), device)
         if start.config != config.model:
             raise ValueError(f"init_checkpoint {config.init_checkpoint}: its model config differs "
                              "from the training config's model")
@@ -145,7 +156,7 @@ def train(config: TrainConfig, out_dir: Path, resume: bool = False, max_steps: i
         rng.bit_generator.state = json.loads(extra["numpy_rng"])
         torch.set_rng_state(extra["torch_rng"])
         log.info("resumed from %s at step %d", last, step)
-    (out_dir / "train_config.json").write_text(json.dumps(to_dict(config), indent=1))
+    write_text_atomic(out_dir / "train_config.json", json.dumps(to_dict(config), indent=1))
     pool = ScenePool(config, out_dir.parent / "scene_cache")
     end = config.steps if max_steps is None else min(config.steps, step + max_steps)
     window: list[dict] = []

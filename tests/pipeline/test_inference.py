@@ -129,7 +129,8 @@ def test_passes_choose_the_coarse_to_fine_sweep_by_size(tmp_path, monkeypatch):
     weights = tmp_path / "narrow.pt"
     weights.write_bytes(b"x")
     monkeypatch.setattr(inference, "DEFAULT_NARROW_WEIGHTS", weights)
-    auto = ModelSection()
+    auto = ModelSection(passes="auto")
+    assert inference.coarse_levels(ModelSection(), 1600, 1200) == 0        # the default: single
     assert inference.coarse_levels(auto, 384, 288) == 0
     assert inference.coarse_levels(auto, 767, 575) == 0
     assert inference.coarse_levels(auto, 768, 576) == 1

@@ -147,3 +147,21 @@ def test_a_failing_validation_loses_no_steps(tmp_path):
           tmp_path / "none")
     history = json.loads(read_checkpoint(tmp_path / "none" / "last.pt")["extra"]["history"])
     assert history["val"][-1] == {"step": 1}
+
+
+def test_narrow_pass_trains_from_the_shipped_weights_behind_the_frozen_coarse_sweep(tmp_path):
+    """configs/train_narrow.yaml at a tiny size: starts from the shipped weights (not random),
+    the loss is the narrow pass's, and validation runs both passes."""
+    from pipeline.checkpoints import DEFAULT_WEIGHTS
+
+    config = apply_overrides(load_yaml(TrainConfig, preset_path("train_narrow")),
+                             TINY + ["steps=1", "learning_rate=0.0"])
+    assert config.narrow is not None and config.init_checkpoint
+    last = train(config, tmp_path / "run")
+    assert np.isfinite(last["loss"]) and 0.0 <= last["bin_accuracy"] <= 1.0
+    history = json.loads(read_checkpoint(tmp_path / "run" / "last.pt")["extra"]["history"])
+    assert 0.0 <= history["val"][-1]["within_1pct"] <= 1.0
+    trained, _ = load_model(tmp_path / "run" / "last.pt")
+    shipped, _ = load_model(DEFAULT_WEIGHTS)
+    for key, value in shipped.state_dict().items():     # learning rate 0: still the start
+        assert torch.equal(value, trained.state_dict()[key]), key
