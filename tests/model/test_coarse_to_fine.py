@@ -124,8 +124,8 @@ def test_padding_repeats_the_last_row_and_column():
 
 @pytest.fixture(scope="module")
 def survey(tmp_path_factory):
-    """A central view of a small synthetic survey (at 192x144: a coarse sweep at 96x72)."""
-    root = synthesize_scene(tmp_path_factory.mktemp("c2f"), 5, size=(192, 144), seed=11)
+    """A central view of a small synthetic survey (at 160x120: a coarse sweep at 80x60)."""
+    root = synthesize_scene(tmp_path_factory.mktemp("c2f"), 5, size=(160, 120), seed=11)
     scene = read_scene(root)
     index = max(range(len(scene)), key=lambda i: len(scene.neighbor_indices(i, 4)))
     from pipeline.image_io import read_depth_gt
@@ -151,7 +151,7 @@ def test_two_passes_track_the_single_sweep_and_cost_fewer_steps(survey):
     engine = CoarseToFineEngine(SweepEngine(load_model(DEFAULT_WEIGHTS)[0]),
                                 SweepEngine(load_model(fine_weights)[0]), NarrowSampling())
     two = engine.estimate(batch.images, batch.K, batch.cam_from_world, planes, 1, "parabola")
-    assert two.depth.shape == two.prob.shape == single.depth.shape == (1, 144, 192)
+    assert two.depth.shape == two.prob.shape == single.depth.shape == (1, 120, 160)
     assert ((two.prob >= 0) & (two.prob <= 1)).all()
     within_single = _within(single.depth[0].numpy(), gt)
     within_two = _within(two.depth[0].numpy(), gt)
@@ -161,19 +161,19 @@ def test_two_passes_track_the_single_sweep_and_cost_fewer_steps(survey):
     small, small_K = engine.coarse_views(batch.images, batch.K)
     coarse = SweepEngine(load_model(DEFAULT_WEIGHTS)[0]).estimate(
         small, small_K, batch.cam_from_world, planes, 1, "parabola")
-    echoed = upsample_depth(coarse.depth, 144, 192)[0].numpy()
+    echoed = upsample_depth(coarse.depth, 120, 160)[0].numpy()
     print("within 1%: single", within_single, "two", within_two, "| within 0.25%: two",
           _within(two.depth[0].numpy(), gt, 0.0025), "echoed", _within(echoed, gt, 0.0025))
     assert _within(two.depth[0].numpy(), gt, 0.0025) > _within(echoed, gt, 0.0025)
 
 def test_two_passes_run_on_sizes_that_do_not_halve_evenly(survey):
     batch, _ = survey
-    images, K = batch.images[..., :140, :188], batch.K            # 188x140: not multiples of 8
+    images, K = batch.images[..., :116, :156], batch.K            # 156x116: not multiples of 8
     planes = DepthSampling(8).hypotheses(batch.depth_min, batch.depth_max).float()
     net = load_model(DEFAULT_WEIGHTS)[0]
     engine = CoarseToFineEngine(SweepEngine(net), SweepEngine(net), NarrowSampling(4))
     est = engine.estimate(images.contiguous(), K, batch.cam_from_world, planes, 1, "parabola")
-    assert est.depth.shape == est.prob.shape == (1, 140, 188)
+    assert est.depth.shape == est.prob.shape == (1, 116, 156)
     assert torch.isfinite(est.depth).all() and (est.depth > 0).all()
     assert torch.allclose(inverse_depth_step(planes),
                           (1 / batch.depth_min - 1 / batch.depth_max).float() / 7)
