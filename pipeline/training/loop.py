@@ -19,9 +19,10 @@ import numpy as np
 import torch
 
 from configs.loader import to_dict
+from model.hypotheses import DepthSampling
 from model.inference import CoarseToFineEngine, SweepEngine
 from model.loss import depth_classification_loss, narrow_classification_loss
-from model.narrow import inverse_depth_step, upsample_depth
+from model.narrow import halve_views, inverse_depth_step, upsample_depth
 from model.network import DHRMVSNet
 from model.precision import cpu_supports_bf16
 from pipeline.checkpoints import DEFAULT_WEIGHTS, load_model, read_checkpoint, save_checkpoint
@@ -83,18 +84,18 @@ class NarrowTargets:
             else DEFAULT_WEIGHTS
         net, _ = load_model(path, device)
         self.engine = SweepEngine(net, "fp32")
-        self.two_pass = lambda fine: CoarseToFineEngine(self.engine, fine, self.narrow.sampling)
+
+    def two_pass(self, fine: SweepEngine) -> CoarseToFineEngine:
+        """The frozen coarse sweep with ``fine`` as its narrow pass (validation runs both)."""
+        return CoarseToFineEngine(self.engine, fine, self.narrow.sampling)
 
     def hypotheses(self, batch: dict[str, torch.Tensor], spacing: str,
                    rng: np.random.Generator) -> torch.Tensor:
         """(B, K, h, w) ascending depths around the coarse sweep's depth of each crop."""
-        from model.hypotheses import DepthSampling
-
         low, high = self.narrow.coarse_depths
         planes = DepthSampling(int(rng.integers(low, high + 1)), spacing).hypotheses(
             batch["depth_min"], batch["depth_max"]).float()
-        two_pass = self.two_pass(None)
-        images, K = two_pass.coarse_views(batch["images"], batch["K"])
+        images, K = halve_views(batch["images"], batch["K"])
         coarse = self.engine.estimate(images, K, batch["cam_from_world"], planes, 1, "parabola")
         centre = upsample_depth(coarse.depth, *batch["images"].shape[-2:])
         return self.narrow.sampling.hypotheses(centre, inverse_depth_step(planes))
