@@ -18,17 +18,14 @@ CAN_APT := $(and $(filter 0,$(shell id -u)),$(shell command -v apt-get))
 # setuptools' note that an install is editable says nothing a user acts on
 QUIET_BUILD := PYTHONWARNINGS="ignore:Editable installation"
 
-# --no-compile: Python byte-compiles the modules a process imports when it first imports them,
-# instead of every module of every package at install (measured on 2 AVX2 cores: 51 s to
-# install without, about 100 s with).
 $(STAMP): pyproject.toml
 	@$(if $(strip $(SYSTEM_PACKAGES)),$(if $(CAN_APT),echo "installing $(strip $(SYSTEM_PACKAGES))"; \
 		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq \
 		$(SYSTEM_PACKAGES) >/dev/null,echo "missing system packages: $(strip $(SYSTEM_PACKAGES)) (install them with your package manager)"),true)
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q --no-compile --upgrade pip
-	$(PY) -m pip install -q --no-compile torch==2.13.0
-	$(QUIET_BUILD) $(PY) -m pip install -q --no-compile -e '.[test]'
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q torch==2.13.0
+	$(QUIET_BUILD) $(PY) -m pip install -q -e '.[test]'
 	@touch $(STAMP)
 
 # The suite runs in TEST_WORKERS processes (pytest-xdist), a test file per process at a time.
