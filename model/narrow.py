@@ -26,10 +26,16 @@ def halve_views(images: torch.Tensor, K: torch.Tensor) -> tuple[torch.Tensor, to
     if H % 2 or W % 2:
         raise ValueError(f"halve_views: {W}x{H} is not even")
     small = F.avg_pool2d(images.reshape(B * V, C, H, W), 2).view(B, V, C, H // 2, W // 2)
-    K = K.clone()
+    return small, halved_cameras(K)
+
+
+def halved_cameras(K):
+    """A copy of K (..., 3, 3), torch or numpy, for views halved by ``halve_views``: focal
+    lengths and principal point halved, the principal point then less 1/4."""
+    K = K.clone() if isinstance(K, torch.Tensor) else K.copy()
     K[..., :2, :] *= 0.5
     K[..., :2, 2] -= 0.25
-    return small, K
+    return K
 
 
 def upsample_depth(depth: torch.Tensor, height: int, width: int) -> torch.Tensor:

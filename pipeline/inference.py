@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from model.hypotheses import DepthSampling
+from model.narrow import halved_cameras
 from pipeline.checkpoints import DEFAULT_NARROW_WEIGHTS, DEFAULT_WEIGHTS, load_model
 from pipeline.config import ModelSection
 from pipeline.image_io import read_image
@@ -39,20 +40,28 @@ def resolve_device(name: str) -> torch.device:
 
 def checkpoint_path(config: ModelSection) -> Path:
     """The weights file a config points to (the shipped model when unset)."""
-    path = Path(config.checkpoint) if config.checkpoint else DEFAULT_WEIGHTS
-    if not path.is_file():
-        where = "model.checkpoint" if config.checkpoint else "the shipped weights"
-        raise FileNotFoundError(f"{where}: checkpoint {path} does not exist")
-    return path
+    return _weights_file(config.checkpoint, DEFAULT_WEIGHTS, "model.checkpoint",
+                         "the shipped weights")
 
 
 def narrow_checkpoint_path(config: ModelSection) -> Path:
     """The narrow pass's weights file a config points to (the shipped one when unset)."""
-    path = Path(config.narrow_checkpoint) if config.narrow_checkpoint else DEFAULT_NARROW_WEIGHTS
+    return _weights_file(config.narrow_checkpoint, DEFAULT_NARROW_WEIGHTS,
+                         "model.narrow_checkpoint", "the shipped narrow-pass weights")
+
+
+def _weights_file(value: str | None, shipped: Path, field: str, shipped_name: str) -> Path:
+    path = Path(value) if value else shipped
     if not path.is_file():
-        where = "model.narrow_checkpoint" if config.narrow_checkpoint else "the shipped narrow-pass weights"
-        raise FileNotFoundError(f"{where}: checkpoint {path} does not exist")
+        raise FileNotFoundError(f"{field if value else shipped_name}: checkpoint {path} does not exist")
     return path
+
+
+def narrow_pass_available(config: ModelSection) -> bool:
+    """Whether the network may run a narrow pass: ``model.passes`` is not single, and its
+    weights are configured or shipped (absent shipped weights make auto sweep once)."""
+    return config.passes != "single" and (config.narrow_checkpoint is not None
+                                           or DEFAULT_NARROW_WEIGHTS.is_file())
 
 
 def coarse_levels(config: ModelSection, width: int, height: int) -> int:
@@ -62,19 +71,17 @@ def coarse_levels(config: ModelSection, width: int, height: int) -> int:
     once."""
     if config.estimator != "network" or config.passes == "single":
         return 0
-    if config.passes == "auto" and config.narrow_checkpoint is None \
-            and not DEFAULT_NARROW_WEIGHTS.is_file():
-        return 0    # no narrow-pass weights shipped (yet): the single sweep
+    if config.passes == "auto" and not narrow_pass_available(config):
+        return 0    # no narrow-pass weights shipped: the single sweep
     levels = config.coarse_to_fine.levels(width, height)
     return max(levels, 1) if config.passes == "coarse_to_fine" else levels
 
 
 def coarse_cameras(K: np.ndarray, levels: int) -> np.ndarray:
     """K (..., 3, 3) of views halved ``levels`` times (``model.narrow.halve_views``)."""
-    K = np.array(K, dtype=np.float64, copy=True)
+    K = np.asarray(K, dtype=np.float64)
     for _ in range(levels):
-        K[..., :2, :] *= 0.5
-        K[..., :2, 2] -= 0.25
+        K = halved_cameras(K)
     return K
 
 

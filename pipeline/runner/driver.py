@@ -169,12 +169,10 @@ def checkpoint_fingerprint(config: RunConfig) -> str:
     single), or a constant naming the plane sweep."""
     if config.model.estimator != "network":
         return f"none:{config.model.estimator}"
-    from pipeline.checkpoints import DEFAULT_NARROW_WEIGHTS
-    from pipeline.inference import checkpoint_path, narrow_checkpoint_path
+    from pipeline.inference import checkpoint_path, narrow_checkpoint_path, narrow_pass_available
 
     main = file_fingerprint(checkpoint_path(config.model))
-    if config.model.passes == "single" or (config.model.narrow_checkpoint is None
-                                           and not DEFAULT_NARROW_WEIGHTS.is_file()):
+    if not narrow_pass_available(config.model):
         return main
     return f"{main}+narrow:{file_fingerprint(narrow_checkpoint_path(config.model))}"
 
