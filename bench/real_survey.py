@@ -3,8 +3,11 @@ the workspace and ``d2hc eval --tiepoints``; prints registration, GPS residuals,
 check and seconds per stage. The photos are read from a folder given on the command line (e.g.
 the CC0 survey OpenDroneMap-ja/odm_data_caliterra); nothing of it is committed.
 
-    python bench/real_survey.py PHOTOS --out /tmp/real --photos 40 [--sfm-size 1600]
-        [--run-size 768] [--estimator network] [--skip-run]
+    python bench/real_survey.py PHOTOS --out /tmp/real --photos 40 [--start 0] [--sfm-size 1600]
+        [--run-size 768] [--estimator network] [--set KEY=VALUE ...] [--skip-run]
+
+``--set`` settings go to ``d2hc run`` (e.g. ``model.passes=coarse_to_fine``); each combination of
+them gets a run folder of its own beside the workspace, so settings can be compared on one SfM.
 """
 
 from __future__ import annotations
@@ -23,10 +26,11 @@ from pipeline.sfm.photos import IMAGE_SUFFIXES
 from machine import cpu_flags
 
 
-def block(photos: Path, count: int, folder: Path) -> Path:
-    """The first ``count`` photos (by name) of ``photos``, linked into ``folder``."""
+def block(photos: Path, count: int, folder: Path, start: int = 0) -> Path:
+    """``count`` photos of ``photos`` from the ``start``-th (by name), linked into ``folder``."""
     folder.mkdir(parents=True, exist_ok=True)
-    names = sorted(p for p in photos.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)[:count]
+    names = sorted(p for p in photos.iterdir()
+                   if p.suffix.lower() in IMAGE_SUFFIXES)[start:start + count]
     for path in names:
         target = folder / path.name
         if not target.exists():
@@ -42,11 +46,14 @@ def main() -> int:
     parser.add_argument("--sfm-size", type=int, default=1600)
     parser.add_argument("--run-size", default="768")
     parser.add_argument("--estimator", default="network", choices=("network", "planesweep"))
+    parser.add_argument("--start", type=int, default=0, help="first photo of the block (by name)")
+    parser.add_argument("--set", dest="settings", action="append", default=[],
+                        metavar="KEY=VALUE", help="a setting of d2hc run (repeatable)")
     parser.add_argument("--skip-run", action="store_true", help="SfM only")
     args = parser.parse_args()
 
     print(f"cpu flags: {cpu_flags()}")
-    folder = block(args.photos, args.count, args.out / "photos")
+    folder = block(args.photos, args.count, args.out / "photos", args.start)
     started = time.perf_counter()
     result = run_sfm(folder, args.out / "ws", SfmOptions(max_size_px=args.sfm_size))
     sfm_s = time.perf_counter() - started
@@ -62,13 +69,15 @@ def main() -> int:
               f"{r['le90_m']:.2f} m, {r.get('inliers', r['num'])}/{r['num']} inliers")
     if args.skip_run:
         return 0
-    out = args.out / f"run_{args.run_size}_{args.estimator}"
+    suffix = "".join(f"_{s.rpartition('.')[2]}" for s in args.settings)
+    out = args.out / f"run_{args.run_size}_{args.estimator}{suffix}"
     shutil.rmtree(out, ignore_errors=True)
     cli = [sys.executable, "-m", "pipeline.cli"]
     started = time.perf_counter()
     subprocess.run([*cli, "run", str(args.out / "ws"), str(out), "--no-progress", "--set",
                     f"scene.max_size_px={args.run_size}", "--set",
-                    f"model.estimator={args.estimator}"], check=True)
+                    f"model.estimator={args.estimator}",
+                    *(a for kv in args.settings for a in ("--set", kv))], check=True)
     run_s = time.perf_counter() - started
     stages = json.loads((out / "run.json").read_text()).get("stage_wall_s", {})
     print(f"run: {run_s:.0f} s ({', '.join(f'{k} {v:.0f} s' for k, v in stages.items())})")

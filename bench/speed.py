@@ -78,6 +78,10 @@ PASSES = {
     "coarse_to_fine D=auto": ["model.passes=coarse_to_fine", "model.depth.num_depths=auto"],
     "coarse_to_fine D=64": ["model.passes=coarse_to_fine", "model.depth.num_depths=64"],
     "default": [],
+    # the same sweeps in compiled float32, where ``auto`` means bf16 (CPUs with AMX or AVX-512-bf16)
+    "today fp32": ["model.passes=single", "model.depth.num_depths=128", "model.precision=fp32"],
+    "coarse_to_fine D=128 fp32": ["model.passes=coarse_to_fine", "model.depth.num_depths=128",
+                                  "model.precision=fp32"],
 }
 # (a setting that sweeps as an earlier one does, e.g. the default as one of the others at this
 # size, is named and not run again)

@@ -172,13 +172,21 @@ class SweepEngine:
             return self._estimate(images, K, cam_from_world, depth_hypotheses, prob_radius,
                                   refinement)
 
+    def warm_up(self, images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor,
+                planes: torch.Tensor, prob_radius: int = 0, refinement: str = "none") -> None:
+        """Compile the graphs for these shapes on a short sweep through ``planes`` (B, 3):
+        the tracking graph is specialised for steps 0 and 1, and from step 2 on made dynamic."""
+        self.estimate(images, K, cam_from_world, planes, prob_radius, refinement)
+
     def _estimate(self, images, K, cam_from_world, depth_hypotheses, prob_radius, refinement):
         context = self.prepare(images, K, cam_from_world)
         states = self.net.initial_states(context)
         winner = StreamingArgmax(prob_radius, refinement == "local_mean")
         refiner = ParabolaRefiner() if refinement == "parabola" else None
         for i in range(depth_hypotheses.shape[1]):
-            depth = depth_hypotheses[:, i].contiguous()   # per pixel: one compiled layout
+            # fresh strides: a slice's batch stride depends on D, and the compiled step's
+            # guards on it would recompile for every D (the warm-up's 2 planes included)
+            depth = depth_hypotheses[:, i].clone(memory_format=torch.contiguous_format)
             logit, states = self.step(context, depth, states)
             self.track(winner, refiner, logit, depth, i)
         depth, prob = winner.result()
@@ -226,6 +234,19 @@ class CoarseToFineEngine:
         """Inputs as ``SweepEngine.estimate``, with ``depth_hypotheses`` (B, D) the coarse
         sweep's planes; H and W multiples of 4 (the coarse sweep sees the views padded to
         multiples of 4 * 2**levels). Depth and probability (B, H, W)."""
+        return self._estimate(images, K, cam_from_world, depth_hypotheses, prob_radius,
+                              refinement)
+
+    def warm_up(self, images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor,
+                planes: torch.Tensor, prob_radius: int = 0, refinement: str = "none") -> None:
+        """Compile both passes' graphs for these shapes: ``planes`` (B, 3) for the coarse sweep,
+        then the first three of the narrow depths (the narrow pass's graphs are per depth step,
+        so its other depths would add compute, not graphs)."""
+        self._estimate(images, K, cam_from_world, planes, prob_radius, refinement,
+                       narrow_depths=planes.shape[1])
+
+    def _estimate(self, images, K, cam_from_world, depth_hypotheses, prob_radius, refinement,
+                  narrow_depths: int | None = None) -> DepthEstimate:
         H, W = images.shape[-2:]
         small, small_K = self.coarse_views(pad_to_multiple(images, 4 * 2 ** self.levels), K)
         coarse = self.coarse.estimate(small, small_K, cam_from_world, depth_hypotheses,
@@ -233,7 +254,7 @@ class CoarseToFineEngine:
         Hp, Wp = small.shape[-2] * 2 ** self.levels, small.shape[-1] * 2 ** self.levels
         centre = upsample_depth(coarse.depth.float(), Hp, Wp)[:, :H, :W]
         narrow = self.narrow.hypotheses(centre, inverse_depth_step(depth_hypotheses))
-        fine = self.fine.estimate(images, K, cam_from_world, narrow, 0,
+        fine = self.fine.estimate(images, K, cam_from_world, narrow[:, :narrow_depths], 0,
                                   "parabola" if refinement == "parabola" else "none")
         prob = torch.nn.functional.interpolate(coarse.prob[:, None].float(), size=(Hp, Wp),
                                                mode="bilinear", align_corners=False)[:, 0, :H, :W]

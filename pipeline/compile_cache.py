@@ -3,7 +3,7 @@ graphs take turns, so that the first compiles and the others load its work from 
 on-disk cache (``TORCHINDUCTOR_CACHE_DIR``, default ``/tmp/torchinductor_$USER``).
 
 The lock is an exclusive ``flock`` on ``d2hc-compile-<key>.lock`` in that folder: held only
-while an engine compiles its graphs on a two-plane sweep (``DepthInferencer.warm_up``), never
+while an engine compiles its graphs on a three-plane sweep (``DepthInferencer.warm_up``), never
 while a view is inferred. Processes on other machines have caches of their own.
 """
 

@@ -270,7 +270,7 @@ class DepthInferencer:
                     yield index, exc
 
     def warm_up(self, batch: ViewBatch) -> None:
-        """Compile the network's graphs for ``batch``'s shapes now, on a two-plane sweep, taking
+        """Compile the network's graphs for ``batch``'s shapes now, on a three-plane sweep, taking
         turns with the other processes of this machine (``pipeline.compile_cache``): the first
         compiles, the others then load the graphs from inductor's cache. Once per shape; nothing
         to do for an eager engine or the plane sweep."""
@@ -281,12 +281,12 @@ class DepthInferencer:
 
         height, width = shape[-2:]
         levels = coarse_levels(self.config, width, height)
-        planes = DepthSampling(2, self.config.depth.spacing).hypotheses(batch.depth_min,
+        planes = DepthSampling(3, self.config.depth.spacing).hypotheses(batch.depth_min,
                                                                          batch.depth_max).float()
         with compile_turn(f"{width}x{height}x{shape[0]}") as waited:
             start = time.perf_counter()
-            self._engine(levels).estimate(batch.images, batch.K, batch.cam_from_world, planes,
-                                          self.config.prob_radius, self.config.refinement)
+            self._engine(levels).warm_up(batch.images, batch.K, batch.cam_from_world, planes,
+                                         self.config.prob_radius, self.config.refinement)
         self._warm.add(shape)
         log.info("network compiled for %dx%d, %d views in %.1f s (%.1f s waiting for another "
                  "process's compile)", width, height, shape[0], time.perf_counter() - start, waited)

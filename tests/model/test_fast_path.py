@@ -12,6 +12,7 @@ import logging
 import pytest
 import torch
 import torch.nn.functional as F
+from torch._dynamo.utils import counters
 
 import model.inference as inference
 import model.precision as precision
@@ -44,11 +45,17 @@ def _estimate(engine, batch, hyp):
 
 def test_fast_path_agrees_with_float32_within_one_depth_step(survey_view):
     """This machine's fast path (``auto``, compiled): bf16 where the CPU has AMX / AVX-512-bf16,
-    compiled float32 elsewhere (an AVX2 CPU emulates bf16: slower than float32)."""
+    compiled float32 elsewhere (an AVX2 CPU emulates bf16: slower than float32). Its warm-up's
+    three planes compile every graph the full sweep runs, so a worker's first view compiles
+    nothing more."""
     batch, hyp = survey_view
     reference = _estimate(SweepEngine(load_model(DEFAULT_WEIGHTS)[0]), batch, hyp)
     engine = SweepEngine(load_model(DEFAULT_WEIGHTS)[0], "auto", compile=True)
+    planes = DepthSampling(3, "inverse_depth").hypotheses(batch.depth_min, batch.depth_max).float()
+    engine.warm_up(batch.images, batch.K, batch.cam_from_world, planes, 1, "parabola")
+    compiled = counters["frames"]["total"]
     fast = _estimate(engine, batch, hyp)
+    assert counters["frames"]["total"] == compiled, "the sweep compiled graphs its warm-up did not"
     assert engine.compiled and engine.dtype == resolve_precision("auto", torch.device("cpu"))
     steps = torch.diff(hyp[0].double())
     index = torch.searchsorted(hyp[0].double(), reference.depth[0].double()).clamp(1, len(steps))
