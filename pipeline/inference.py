@@ -216,36 +216,27 @@ class DepthInferencer:
         tune_malloc()
         if self.device.type == "cuda":
             torch.backends.cudnn.benchmark = True    # one image size per run: tune convs once
-        self.engine = None
-        self._two_pass: dict[int, object] = {}   # coarse levels -> CoarseToFineEngine
         self._warm: set[tuple[int, ...]] = set()  # (V, 3, H, W) compiled for (``warm_up``)
-        if config.estimator == "network":
-            from model.inference import SweepEngine
-            path = checkpoint_path(config)
-            net, self.metadata = load_model(path, self.device)
-            self.engine = SweepEngine(net, config.precision, config.compile)
-            log.info("loaded %s (%s) on %s, convolutions in %s%s", path,
-                     self.metadata.get("name", "checkpoint"), self.device,
-                     str(self.engine.dtype).removeprefix("torch."),
-                     ", depth step compiled" if self.engine.compiled else "")
-        else:
-            self.metadata = {"estimator": "planesweep"}
+        from model.estimators import ESTIMATORS
 
-    def _engine(self, levels: int):
-        """The sweep for views halved ``levels`` times for the coarse pass (0: single)."""
-        if not levels:
-            return self.engine
-        if levels not in self._two_pass:
-            from model.inference import CoarseToFineEngine, SweepEngine
-            path = narrow_checkpoint_path(self.config)
-            fine, _ = load_model(path, self.device)
-            self._two_pass[levels] = CoarseToFineEngine(
-                self.engine, SweepEngine(fine, self.config.precision, self.config.compile),
-                self.config.coarse_to_fine, levels)
-            log.info("coarse-to-fine: the sweep on the views halved %d time(s), then %d depths "
-                     "per pixel at full size (%s)", levels, self.config.coarse_to_fine.num_hypotheses,
-                     path)
-        return self._two_pass[levels]
+        if config.estimator not in ESTIMATORS:
+            raise ValueError(f"model.estimator {config.estimator!r}: no such estimator; "
+                             f"expected one of {', '.join(ESTIMATORS)}")
+        self.metadata = {"estimator": config.estimator}
+        self.estimators = ESTIMATORS[config.estimator].build(config, self._load_weights)
+        single = self.estimators.for_levels(0)
+        log.info("depth by the %s on %s, in %s%s", config.estimator, self.device,
+                 str(single.dtype).removeprefix("torch."), ", compiled" if single.compiled else "")
+
+    def _load_weights(self, which: str):
+        """The network (which: "network", its metadata kept) or the narrow pass's ("narrow")."""
+        path = checkpoint_path(self.config) if which == "network" else \
+            narrow_checkpoint_path(self.config)
+        net, metadata = load_model(path, self.device)
+        if which == "network":
+            self.metadata = metadata
+        log.info("loaded %s (%s) on %s", path, metadata.get("name", "checkpoint"), self.device)
+        return net
 
     def infer(self, scene: Scene, index: int) -> tuple[np.ndarray, np.ndarray]:
         """Depth (H, W) and probability (H, W) of view ``index``, float32 numpy."""
@@ -275,18 +266,19 @@ class DepthInferencer:
         compiles, the others then load the graphs from inductor's cache. Once per shape; nothing
         to do for an eager engine or the plane sweep."""
         shape = tuple(batch.images.shape[1:])
-        if self.engine is None or not self.engine.compiled or shape in self._warm:
+        height, width = shape[-2:]
+        levels = coarse_levels(self.config, width, height)
+        estimator = self.estimators.for_levels(levels)
+        if not estimator.compiled or shape in self._warm:
             return
         from pipeline.compile_cache import compile_turn
 
-        height, width = shape[-2:]
-        levels = coarse_levels(self.config, width, height)
         planes = DepthSampling(3, self.config.depth.spacing).hypotheses(batch.depth_min,
                                                                          batch.depth_max).float()
         with compile_turn(f"{width}x{height}x{shape[0]}") as waited:
             start = time.perf_counter()
-            self._engine(levels).warm_up(batch.images, batch.K, batch.cam_from_world, planes,
-                                         self.config.prob_radius, self.config.refinement)
+            estimator.warm_up(batch.images, batch.K, batch.cam_from_world, planes,
+                              self.config.prob_radius, self.config.refinement)
         self._warm.add(shape)
         log.info("network compiled for %dx%d, %d views in %.1f s (%.1f s waiting for another "
                  "process's compile)", width, height, shape[0], time.perf_counter() - start, waited)
@@ -296,12 +288,8 @@ class DepthInferencer:
         levels = coarse_levels(self.config, width, height)
         hyp = view_sampling(self.config.depth, batch, levels).hypotheses(batch.depth_min,
                                                                          batch.depth_max).float()
-        if self.engine is not None:
-            self.warm_up(batch)
-            est = self._engine(levels).estimate(batch.images, batch.K, batch.cam_from_world, hyp,
-                                                self.config.prob_radius, self.config.refinement)
-        else:
-            from model.planesweep import plane_sweep_depth
-            est = plane_sweep_depth(batch.images, batch.K, batch.cam_from_world, hyp,
-                                    self.config.planesweep)
+        self.warm_up(batch)
+        est = self.estimators.for_levels(levels).estimate(
+            batch.images, batch.K, batch.cam_from_world, hyp, self.config.prob_radius,
+            self.config.refinement)
         return (est.depth[0].float().cpu().numpy(), est.prob[0].float().cpu().numpy())
