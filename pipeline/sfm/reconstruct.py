@@ -20,6 +20,7 @@ Convention: see ``pipeline.sfm.workspace`` (model + offset = CRS coordinates).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -27,57 +28,27 @@ import shutil
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING
 
 import numpy as np
-from PIL import Image, ImageOps
 
+from pipeline.cluster_sizing import SYNCHRONOUS
 from pipeline.georef import (fit_ground_similarity, kilometre_offset, lonlat_to_crs,
                              position_residuals, utm_crs)
-from pipeline.io.atomic import atomic_folder, atomic_path, write_text_atomic
+from pipeline.io.atomic import atomic_folder, write_text_atomic
 from pipeline.pycolmap_import import pycolmap
-from pipeline.sfm.photos import PhotoFolder, camera_groups, scan_photos
+from pipeline.sfm.options import SfmOptions
+from pipeline.sfm.parallel import BATCHES_DIR
+from pipeline.sfm.photos import PhotoFolder, scan_photos
+from pipeline.sfm.steps import choose_matcher, extract_features, match, write_copies
 from pipeline.sfm.workspace import (DATABASE_FILE, IMAGES_DIR, MAPPING_DIR, MODEL_DIR,
                                     SUMMARY_FILE)
 from tiling.ground import estimate_up
 
+if TYPE_CHECKING:
+    from pipeline.config import ClusterSection
+
 log = logging.getLogger("d2hc.sfm")
-
-
-@dataclass(frozen=True)
-class SfmOptions:
-    """Settings of ``d2hc sfm``."""
-
-    max_size_px: int = 1600
-    """Longest side of the copies that features are found on and that MVS reads."""
-    matcher: Literal["auto", "exhaustive", "spatial", "sequential"] = "auto"
-    """auto: exhaustive up to exhaustive_max_photos, else spatial (GPS) or sequential."""
-    exhaustive_max_photos: int = 60
-    """Largest set matched exhaustively under matcher=auto."""
-    spatial_neighbors: int = 30
-    """Spatial matching: each photo is matched with this many nearest photos by GPS."""
-    mapper: Literal["incremental", "global"] = "incremental"
-    """COLMAP's incremental mapper, or GLOMAP's global one."""
-    camera_model: str = "SIMPLE_RADIAL"
-    """The lens model of every camera (undistorted by ``d2hc run``)."""
-    max_num_features: int = 8192
-    """SIFT features per photo at most."""
-    gps_accuracy_m: float = 10.0
-    """RANSAC threshold of the GPS alignment: consumer GPS in photos' EXIF is off by metres
-    (caliterra's compact camera: ~10 m between consecutive photos)."""
-    num_threads: int = -1
-    """Threads of every COLMAP step (-1: all cores)."""
-
-    def __post_init__(self) -> None:
-        if self.max_size_px < 64:
-            raise ValueError(f"sfm max_size_px must be >= 64, got {self.max_size_px}")
-        if self.matcher not in ("auto", "exhaustive", "spatial", "sequential"):
-            raise ValueError(f"sfm matcher must be auto, exhaustive, spatial or sequential, got "
-                             f"{self.matcher!r}")
-        if self.mapper not in ("incremental", "global"):
-            raise ValueError(f"sfm mapper must be incremental or global, got {self.mapper!r}")
-        if not self.gps_accuracy_m > 0:
-            raise ValueError(f"sfm gps_accuracy_m must be > 0, got {self.gps_accuracy_m}")
 
 
 @dataclass
@@ -99,88 +70,6 @@ class SfmResult:
     warnings: list[str] = field(default_factory=list)
     reused: bool = False
     """True when an earlier run's model was kept (same photos and options): nothing redone."""
-
-
-# --- steps ----------------------------------------------------------------------------------------
-def write_copies(photos: PhotoFolder, images_dir: Path, max_size_px: int) -> None:
-    """Upright copies at ``max_size_px`` (never upscaled), EXIF kept with orientation 1; a copy
-    already there is kept (each written atomically)."""
-    images_dir.mkdir(parents=True, exist_ok=True)
-    for photo in photos.photos:
-        target = images_dir / photo.name
-        if target.is_file():
-            continue
-        with Image.open(photo.path) as image:
-            exif = image.getexif()
-            for ifd in (0x8825, 0x8769):
-                exif.get_ifd(ifd)                  # loaded, so that tobytes writes them back
-            upright = ImageOps.exif_transpose(image).convert("RGB")
-        exif[0x0112] = 1
-        scale = max_size_px / max(upright.size)
-        if scale < 1:
-            size = (max(1, round(upright.width * scale)), max(1, round(upright.height * scale)))
-            upright = upright.resize(size, Image.Resampling.LANCZOS)
-        fmt = "JPEG" if target.suffix.lower() in (".jpg", ".jpeg") else None
-        with atomic_path(target) as tmp:   # keeps the suffix, from which PIL picks other formats
-            upright.save(tmp, format=fmt, quality=95, exif=exif.tobytes())
-
-
-def extract_features(photos: PhotoFolder, workspace: Path, options: SfmOptions) -> None:
-    """SIFT features of every copy into the database; one camera per camera group."""
-    database = workspace / DATABASE_FILE
-    extraction = pycolmap.FeatureExtractionOptions()
-    extraction.max_image_size = options.max_size_px
-    extraction.num_threads = options.num_threads
-    extraction.sift.max_num_features = options.max_num_features
-    done = _names_in_database(database)
-    for group in camera_groups(photos.photos).values():
-        names = [p.name for p in group if p.name not in done]
-        if not names:
-            continue
-        reader = pycolmap.ImageReaderOptions()
-        reader.camera_model = options.camera_model
-        pycolmap.extract_features(database, workspace / IMAGES_DIR, image_names=names,
-                                  camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
-                                  extraction_options=extraction, device=pycolmap.Device.cpu)
-
-
-def _names_in_database(database: Path) -> set[str]:
-    """Names of the images whose keypoints the database holds."""
-    if not database.is_file():
-        return set()
-    db = pycolmap.Database.open(str(database))
-    try:
-        return {img.name for img in db.read_all_images() if db.exists_keypoints(img.image_id)}
-    finally:
-        db.close()
-
-
-def choose_matcher(photos: PhotoFolder, options: SfmOptions) -> str:
-    """The matcher ``options.matcher`` means for these photos."""
-    if options.matcher != "auto":
-        if options.matcher == "spatial" and not any(p.has_gps for p in photos.photos):
-            raise ValueError(f"{photos.root}: sfm matcher spatial needs GPS in the photos' EXIF; "
-                             "none has it (use exhaustive or sequential)")
-        return options.matcher
-    if len(photos.photos) <= options.exhaustive_max_photos:
-        return "exhaustive"
-    return "spatial" if sum(p.has_gps for p in photos.photos) >= 3 else "sequential"
-
-
-def match(workspace: Path, matcher: str, options: SfmOptions) -> None:
-    """Match and verify image pairs (COLMAP skips the pairs it has already matched)."""
-    database = workspace / DATABASE_FILE
-    matching = pycolmap.FeatureMatchingOptions()
-    matching.num_threads = options.num_threads
-    common = dict(matching_options=matching, device=pycolmap.Device.cpu)
-    if matcher == "exhaustive":
-        pycolmap.match_exhaustive(database, **common)
-    elif matcher == "spatial":
-        pairing = pycolmap.SpatialPairingOptions()
-        pairing.max_num_neighbors = options.spatial_neighbors
-        pycolmap.match_spatial(database, pairing_options=pairing, **common)
-    else:
-        pycolmap.match_sequential(database, **common)
 
 
 def map_models(workspace: Path, options: SfmOptions) -> dict[int, "pycolmap.Reconstruction"]:
@@ -270,11 +159,38 @@ def _describe(rec: "pycolmap.Reconstruction") -> list[dict]:
 
 
 # --- the command ----------------------------------------------------------------------------------
+def uses_dask(options: SfmOptions, cluster: "ClusterSection | None") -> bool:
+    """Whether copies, features and matching run as Dask tasks: ``options.parallel``, where
+    auto means PLACEHOLDER."""
+    if options.parallel != "auto":
+        return options.parallel == "dask"
+    return cluster is not None and bool(cluster.scheduler_address) \
+        and cluster.scheduler_address != SYNCHRONOUS
+
+
+def _dask_steps(stack: contextlib.ExitStack, photos: PhotoFolder, workspace: Path, matcher: str,
+                options: SfmOptions, cluster: "ClusterSection | None", seconds: dict) -> list:
+    """The steps of the Dask path, on a client that ``stack`` closes (started here; its
+    start-up time goes into ``seconds['cluster']``)."""
+    from pipeline.config import ClusterSection
+    from pipeline.runner.cluster import describe_client, open_client
+    from pipeline.sfm.parallel import features_on_cluster, match_on_cluster
+
+    started = time.perf_counter()
+    client = stack.enter_context(open_client(cluster or ClusterSection(), torch_threads=1))
+    seconds["cluster"] = round(time.perf_counter() - started, 2)
+    log.info("sfm: %s", describe_client(client))
+    return [("copies+features", lambda: features_on_cluster(client, photos, workspace, options)),
+            ("matching", lambda: match_on_cluster(client, workspace, matcher, options))]
+
+
 def run_sfm(photo_dir: str | os.PathLike, workspace: str | os.PathLike,
-            options: SfmOptions = SfmOptions(), progress: bool = False) -> SfmResult:
+            options: SfmOptions = SfmOptions(), progress: bool = False,
+            cluster: "ClusterSection | None" = None) -> SfmResult:
     """Photos in ``photo_dir`` -> a COLMAP workspace in ``workspace`` (see the module docstring).
     A rerun reuses the copies, the features and matches; it maps again unless the model of an
-    earlier run with the same photos and options is there."""
+    earlier run with the same photos and options is there. ``cluster``: where the Dask path
+    runs (``uses_dask``); None = a LocalCluster sized to the machine."""
     from tqdm import tqdm
 
     photos = scan_photos(photo_dir)
@@ -293,17 +209,22 @@ def run_sfm(photo_dir: str | os.PathLike, workspace: str | os.PathLike,
     _start_afresh_if_settings_changed(workspace, options)
     matcher = choose_matcher(photos, options)
     seconds: dict[str, float] = {}
-    steps = [("copies", lambda: write_copies(photos, workspace / IMAGES_DIR, options.max_size_px)),
-             ("features", lambda: extract_features(photos, workspace, options)),
-             ("matching", lambda: match(workspace, matcher, options))]
     bar = tqdm(total=5, desc="sfm", unit="step", disable=not progress)
-    for name, step in steps:
-        log.info("sfm: %s (%d photos%s)", name, len(photos.photos),
-                 f", {matcher}" if name == "matching" else "")
-        started = time.perf_counter()
-        step()
-        seconds[name] = round(time.perf_counter() - started, 2)
-        bar.update(1)
+    with contextlib.ExitStack() as stack:
+        if uses_dask(options, cluster):
+            steps = _dask_steps(stack, photos, workspace, matcher, options, cluster, seconds)
+        else:
+            steps = [("copies", lambda: write_copies(photos, workspace / IMAGES_DIR,
+                                                     options.max_size_px)),
+                     ("features", lambda: extract_features(photos, workspace, options)),
+                     ("matching", lambda: match(workspace, matcher, options))]
+        for name, step in steps:
+            log.info("sfm: %s (%d photos%s)", name, len(photos.photos),
+                     f", {matcher}" if name == "matching" else "")
+            started = time.perf_counter()
+            step()
+            seconds[name] = round(time.perf_counter() - started, 2)
+            bar.update(2 if name == "copies+features" else 1)
     started = time.perf_counter()
     log.info("sfm: %s mapping", options.mapper)
     models = map_models(workspace, options)
@@ -357,6 +278,7 @@ def _start_afresh_if_settings_changed(workspace: Path, options: SfmOptions) -> N
         log.info("%s: copies and features were made with other settings (%s); made again",
                  workspace, recorded or "unknown")
         shutil.rmtree(workspace / IMAGES_DIR, ignore_errors=True)
+        shutil.rmtree(workspace / BATCHES_DIR, ignore_errors=True)
         (workspace / DATABASE_FILE).unlink(missing_ok=True)
     write_text_atomic(path, json.dumps(wanted))
 
@@ -366,6 +288,14 @@ def _write_model(rec: "pycolmap.Reconstruction", folder: Path) -> None:
     folder.parent.mkdir(parents=True, exist_ok=True)
     with atomic_folder(folder) as partial:
         rec.write_binary(str(partial))
+
+
+_PLACEMENT_SETTINGS = ("parallel", "feature_batch_photos", "match_batch_pairs")
+"""Options that say where the work runs, not what it makes: an earlier model stays valid."""
+
+
+def _result_settings(options: dict) -> dict:
+    return {k: v for k, v in options.items() if k not in _PLACEMENT_SETTINGS}
 
 
 def _previous(workspace: Path, photos: PhotoFolder, options: SfmOptions) -> SfmResult | None:
@@ -378,7 +308,7 @@ def _previous(workspace: Path, photos: PhotoFolder, options: SfmOptions) -> SfmR
         summary = json.loads(path.read_text())
     except ValueError:
         return None
-    if summary.get("options") != asdict(options) or \
+    if _result_settings(summary.get("options") or {}) != _result_settings(asdict(options)) or \
             summary.get("photo_names") != [p.name for p in photos.photos]:
         return None
     fields = SfmResult.__dataclass_fields__

@@ -1,0 +1,55 @@
+"""The settings of ``d2hc sfm`` (``SfmOptions``)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+
+@dataclass(frozen=True)
+class SfmOptions:
+    """Settings of ``d2hc sfm``."""
+
+    max_size_px: int = 1600
+    """Longest side of the copies that features are found on and that MVS reads."""
+    matcher: Literal["auto", "exhaustive", "spatial", "sequential"] = "auto"
+    """auto: exhaustive up to exhaustive_max_photos, else spatial (GPS) or sequential."""
+    exhaustive_max_photos: int = 60
+    """Largest set matched exhaustively under matcher=auto."""
+    spatial_neighbors: int = 30
+    """Spatial matching: each photo is matched with this many nearest photos by GPS."""
+    mapper: Literal["incremental", "global"] = "incremental"
+    """COLMAP's incremental mapper, or GLOMAP's global one."""
+    camera_model: str = "SIMPLE_RADIAL"
+    """The lens model of every camera (undistorted by ``d2hc run``)."""
+    max_num_features: int = 8192
+    """SIFT features per photo at most."""
+    gps_accuracy_m: float = 10.0
+    """RANSAC threshold of the GPS alignment: consumer GPS in photos' EXIF is off by metres
+    (caliterra's compact camera: ~10 m between consecutive photos)."""
+    num_threads: int = -1
+    """Threads of every COLMAP step (-1: all cores; on Dask, each task's share of its host's
+    cores)."""
+    parallel: Literal["auto", "local", "dask"] = "auto"
+    """Where copies, features and matching run: local (this process, COLMAP's threads), dask
+    (batches as tasks of a Dask cluster, ``pipeline.sfm.parallel``), auto (PLACEHOLDER)."""
+    feature_batch_photos: int = 4
+    """Dask: photos per copies-and-features task."""
+    match_batch_pairs: int = 64
+    """Dask: image pairs per matching task."""
+
+    def __post_init__(self) -> None:
+        if self.max_size_px < 64:
+            raise ValueError(f"sfm max_size_px must be >= 64, got {self.max_size_px}")
+        if self.matcher not in ("auto", "exhaustive", "spatial", "sequential"):
+            raise ValueError(f"sfm matcher must be auto, exhaustive, spatial or sequential, got "
+                             f"{self.matcher!r}")
+        if self.mapper not in ("incremental", "global"):
+            raise ValueError(f"sfm mapper must be incremental or global, got {self.mapper!r}")
+        if not self.gps_accuracy_m > 0:
+            raise ValueError(f"sfm gps_accuracy_m must be > 0, got {self.gps_accuracy_m}")
+        if self.parallel not in ("auto", "local", "dask"):
+            raise ValueError(f"sfm parallel must be auto, local or dask, got {self.parallel!r}")
+        for name in ("feature_batch_photos", "match_batch_pairs"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"sfm {name} must be >= 1, got {getattr(self, name)}")
