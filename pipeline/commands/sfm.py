@@ -2,7 +2,8 @@
 georeferenced from their GPS; WORKSPACE is then a COLMAP scene for ``d2hc run``.
 
 Exit status: 0 when a model was made (photos left out are listed), 2 for a usage or input
-error (no usable photos, none registered).
+error (no usable photos, none registered), 3 when Dask batches failed (the finished ones are
+kept: the same command continues).
 """
 
 from __future__ import annotations
@@ -43,14 +44,41 @@ def format_result(result) -> str:
     return "\n".join(lines)
 
 
+def cluster_from_args(args: argparse.Namespace):
+    """(parallel setting, ``ClusterSection`` or None) from the cluster flags; ValueError for
+    flags that contradict each other. ``--workers`` / ``--threads-per-worker`` ask for a
+    LocalCluster, so under ``--parallel auto`` they mean dask."""
+    from pipeline.config import ClusterSection
+
+    sizing = [flag for flag, value in (("--workers", args.workers),
+                                       ("--threads-per-worker", args.threads_per_worker))
+              if value is not None]
+    parallel = args.parallel
+    if sizing and args.scheduler not in (None, "synchronous"):
+        raise ValueError(f"{' and '.join(sizing)} size the LocalCluster that d2hc starts; with "
+                         f"--scheduler {args.scheduler} the tasks run on that cluster's workers")
+    if (sizing or args.scheduler) and parallel == "local":
+        flags = sizing + (["--scheduler"] if args.scheduler else [])
+        raise ValueError(f"{' and '.join(flags)} place Dask tasks; --parallel local runs every "
+                         "step in this process (use --parallel dask or auto)")
+    if sizing and parallel == "auto":
+        parallel = "dask"
+    if not sizing and not args.scheduler:
+        return parallel, None
+    return parallel, ClusterSection(scheduler_address=args.scheduler,
+                                    n_workers=args.workers or 0,
+                                    threads_per_worker=args.threads_per_worker or 1)
+
+
 def run(args: argparse.Namespace) -> int:
     from pipeline.sfm import SfmOptions, run_sfm
 
+    parallel, cluster = cluster_from_args(args)
     options = SfmOptions(max_size_px=args.max_size, matcher=args.matcher, mapper=args.mapper,
                          camera_model=args.camera_model, gps_accuracy_m=args.gps_accuracy,
-                         exhaustive_max_photos=args.exhaustive_max)
+                         exhaustive_max_photos=args.exhaustive_max, parallel=parallel)
     result = run_sfm(args.photos, args.workspace, options,
-                     progress=not args.no_progress and sys.stderr.isatty())
+                     progress=not args.no_progress and sys.stderr.isatty(), cluster=cluster)
     print(format_result(result))
     return 0
 
@@ -74,5 +102,16 @@ def register(subparsers) -> None:
                         help="COLMAP lens model of every camera (default SIMPLE_RADIAL)")
     parser.add_argument("--gps-accuracy", type=float, default=10.0, metavar="M",
                         help="GPS accuracy in metres: the alignment's RANSAC threshold (10)")
+    parser.add_argument("--parallel", default="auto", choices=("auto", "local", "dask"),
+                        help="where copies, features and matching run: local (this process), "
+                             "dask (batches as Dask tasks), auto (PLACEHOLDER)")
+    parser.add_argument("--workers", type=positive_int("--workers"), metavar="N",
+                        help="Dask: LocalCluster worker processes (default: sized to the machine)")
+    parser.add_argument("--threads-per-worker", type=positive_int("--threads-per-worker"),
+                        metavar="T", help="Dask: tasks each LocalCluster worker runs at once (1)")
+    parser.add_argument("--scheduler", metavar="ADDRESS",
+                        help="Dask: use this scheduler (tcp://host:8786) instead of a "
+                             "LocalCluster; the workers must see PHOTOS and WORKSPACE at the same "
+                             "paths; 'synchronous' runs the batches in this process")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(func=run)

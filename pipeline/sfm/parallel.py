@@ -49,6 +49,9 @@ BATCHES_DIR = ".d2hc_sfm_batches"
 class BatchesFailed(RuntimeError):
     """Some batches raised; the finished ones are kept for the rerun."""
 
+    exit_status = 3
+    """``d2hc sfm`` stops with this status (incomplete, as ``d2hc run``): a rerun continues."""
+
 
 @dataclass(frozen=True)
 class FeatureBatch:
