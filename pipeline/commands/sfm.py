@@ -70,6 +70,14 @@ def cluster_from_args(args: argparse.Namespace):
                                     threads_per_worker=args.threads_per_worker or 1)
 
 
+def open_sfm_client(cluster):
+    """The client of ``d2hc sfm``'s Dask path (``pipeline.runner.cluster.open_client``): each
+    task's share of its host's CPUs becomes torch's thread count, which the tasks read."""
+    from pipeline.runner.cluster import open_client
+
+    return open_client(cluster, torch_threads=0)
+
+
 def run(args: argparse.Namespace) -> int:
     from pipeline.sfm import SfmOptions, run_sfm
 
@@ -78,7 +86,8 @@ def run(args: argparse.Namespace) -> int:
                          camera_model=args.camera_model, gps_accuracy_m=args.gps_accuracy,
                          exhaustive_max_photos=args.exhaustive_max, parallel=parallel)
     result = run_sfm(args.photos, args.workspace, options,
-                     progress=not args.no_progress and sys.stderr.isatty(), cluster=cluster)
+                     progress=not args.no_progress and sys.stderr.isatty(), cluster=cluster,
+                     open_client=open_sfm_client)
     print(format_result(result))
     return 0
 

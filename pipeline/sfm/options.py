@@ -33,6 +33,8 @@ class SfmOptions:
     parallel: Literal["auto", "local", "dask"] = "auto"
     """Where copies, features and matching run: local (this process, COLMAP's threads), dask
     (batches as tasks of a Dask cluster, ``pipeline.sfm.parallel``), auto (PLACEHOLDER)."""
+    dask_min_photos: int = 16
+    """parallel=auto on this machine: the fewest photos for which a LocalCluster is started."""
     feature_batch_photos: int = 4
     """Dask: photos per copies-and-features task."""
     match_batch_pairs: int = 64
@@ -50,6 +52,6 @@ class SfmOptions:
             raise ValueError(f"sfm gps_accuracy_m must be > 0, got {self.gps_accuracy_m}")
         if self.parallel not in ("auto", "local", "dask"):
             raise ValueError(f"sfm parallel must be auto, local or dask, got {self.parallel!r}")
-        for name in ("feature_batch_photos", "match_batch_pairs"):
+        for name in ("feature_batch_photos", "match_batch_pairs", "dask_min_photos"):
             if getattr(self, name) < 1:
                 raise ValueError(f"sfm {name} must be >= 1, got {getattr(self, name)}")

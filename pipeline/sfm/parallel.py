@@ -117,28 +117,25 @@ def plan_match_batches(database: Path, matcher: str, options) -> list[MatchBatch
 
 
 # --- tasks (run on a worker) ----------------------------------------------------------------------
-def task_threads(num_threads: int, slots_per_host: int) -> int:
-    """COLMAP threads of one task: ``num_threads`` when set (> 0), else the host's CPUs shared
-    out among the task slots running there."""
-    from pipeline.cluster_sizing import usable_cpus
-
+def task_threads(num_threads: int) -> int:
+    """COLMAP threads of one task: ``num_threads`` when set (> 0); else, on a Dask worker, the
+    task's share of its host's CPUs, which the cluster's worker setup
+    (``pipeline.runner.cluster.WorkerSetup``) gives torch as its thread count; else all CPUs
+    (-1, this process)."""
     if num_threads > 0:
         return num_threads
-    return max(1, usable_cpus() // max(1, slots_per_host))
-
-
-def _slots_here(workers_per_host: int) -> int:
-    """Task slots on this host: this worker's threads times the workers per host (1 outside
-    a worker)."""
     try:
         from distributed import get_worker
 
-        return max(1, get_worker().state.nthreads) * workers_per_host
-    except ValueError:                   # not in a worker: the synchronous path
-        return 1
+        get_worker()
+    except ValueError:                   # not on a worker: the batches run in this process
+        return -1
+    import torch
+
+    return max(1, torch.get_num_threads())
 
 
-def feature_task(batch: FeatureBatch, workspace: str, options, workers_per_host: int) -> str:
+def feature_task(batch: FeatureBatch, workspace: str, options) -> str:
     """Write the copies of ``batch`` and extract their features into the batch's database;
     its path. ValueError naming the photos COLMAP did not read."""
     workspace = Path(workspace)
@@ -147,7 +144,7 @@ def feature_task(batch: FeatureBatch, workspace: str, options, workers_per_host:
     for photo in batch.photos:
         write_copy(photo, images, options.max_size_px)
     target = feature_batch_path(workspace, batch, options)
-    threads = task_threads(options.num_threads, _slots_here(workers_per_host))
+    threads = task_threads(options.num_threads)
     with atomic_path(target, side_files=True) as tmp:
         extract_group(tmp, images, batch.names, options, threads)
         missing = sorted(set(batch.names) - names_with_keypoints(tmp))
@@ -157,11 +154,11 @@ def feature_task(batch: FeatureBatch, workspace: str, options, workers_per_host:
     return str(target)
 
 
-def match_task(batch: MatchBatch, workspace: str, options, workers_per_host: int) -> str:
+def match_task(batch: MatchBatch, workspace: str, options) -> str:
     """Match and verify the pairs of ``batch`` in a database of their images only; its path."""
     workspace = Path(workspace)
     target = match_batch_path(workspace, batch)
-    threads = task_threads(options.num_threads, _slots_here(workers_per_host))
+    threads = task_threads(options.num_threads)
     with atomic_path(target, side_files=True) as tmp:
         names = copy_images(workspace / DATABASE_FILE, tmp, batch.pairs)
         pairs_file = temporary_name(target.with_suffix(".txt"))
@@ -291,22 +288,19 @@ def write_matches(database: Path, batches: list[MatchBatch], paths: list[Path]) 
 
 # --- execution ------------------------------------------------------------------------------------
 def run_batches(client, task, batches: list, workspace: Path, options) -> list[Path]:
-    """``task(batch, workspace, options, workers per host)`` for every batch, on the client's
-    workers (in this process when ``client`` is None); the batch databases' paths, in batch
-    order. BatchesFailed after all ran when some raised."""
-    from pipeline.runner.cluster import workers_per_host
-
+    """``task(batch, workspace, options)`` for every batch, on the client's workers (in this
+    process when ``client`` is None); the batch databases' paths, in batch order. BatchesFailed
+    after all ran when some raised."""
     if client is None:
         results, errors = [], {}
         for k, batch in enumerate(batches):
             try:
-                results.append(task(batch, str(workspace), options, 1))
+                results.append(task(batch, str(workspace), options))
             except Exception as exc:     # noqa: BLE001 (reported below, with the others)
                 errors[k] = exc
     else:
-        per_host = workers_per_host(client)
         futures = client.map(task, batches, workspace=str(workspace), options=options,
-                             workers_per_host=per_host, pure=False)
+                             pure=False)
         results = client.gather(futures, errors="skip")
         errors = {k: f.exception() for k, f in enumerate(futures) if f.status == "error"}
     if errors:

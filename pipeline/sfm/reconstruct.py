@@ -32,7 +32,6 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from pipeline.cluster_sizing import SYNCHRONOUS
 from pipeline.georef import (fit_ground_similarity, kilometre_offset, lonlat_to_crs,
                              position_residuals, utm_crs)
 from pipeline.io.atomic import atomic_folder, write_text_atomic
@@ -159,38 +158,57 @@ def _describe(rec: "pycolmap.Reconstruction") -> list[dict]:
 
 
 # --- the command ----------------------------------------------------------------------------------
-def uses_dask(options: SfmOptions, cluster: "ClusterSection | None") -> bool:
-    """Whether copies, features and matching run as Dask tasks: ``options.parallel``, where
-    auto means PLACEHOLDER."""
+def _default_cluster() -> "ClusterSection":
+    from pipeline.config import ClusterSection
+
+    return ClusterSection()
+
+
+def uses_dask(options: SfmOptions, cluster: "ClusterSection | None", num_photos: int) -> bool:
+    """Whether copies, features and matching run as Dask tasks: ``options.parallel``; auto
+    (see ``SfmOptions.parallel``): on the cluster of a scheduler address, else on a
+    LocalCluster when it has two task slots or more and there are ``dask_min_photos``."""
+    from pipeline.cluster_sizing import SYNCHRONOUS, local_sizing
+
     if options.parallel != "auto":
         return options.parallel == "dask"
-    return cluster is not None and bool(cluster.scheduler_address) \
-        and cluster.scheduler_address != SYNCHRONOUS
+    address = cluster.scheduler_address if cluster is not None else None
+    if address:
+        return address != SYNCHRONOUS
+    sizing = local_sizing(cluster or _default_cluster(), torch_threads=1)
+    return num_photos >= options.dask_min_photos and \
+        sizing.n_workers * sizing.threads_per_worker >= 2
 
 
 def _dask_steps(stack: contextlib.ExitStack, photos: PhotoFolder, workspace: Path, matcher: str,
-                options: SfmOptions, cluster: "ClusterSection | None", seconds: dict) -> list:
-    """The steps of the Dask path, on a client that ``stack`` closes (started here; its
-    start-up time goes into ``seconds['cluster']``)."""
-    from pipeline.config import ClusterSection
-    from pipeline.runner.cluster import describe_client, open_client
+                options: SfmOptions, client_cm, seconds: dict) -> list:
+    """The steps of the Dask path, on the client that the context manager ``client_cm`` gives
+    (``stack`` closes it; its start-up time goes into ``seconds['cluster']``)."""
     from pipeline.sfm.parallel import features_on_cluster, match_on_cluster
 
     started = time.perf_counter()
-    client = stack.enter_context(open_client(cluster or ClusterSection(), torch_threads=1))
+    client = stack.enter_context(client_cm)
     seconds["cluster"] = round(time.perf_counter() - started, 2)
-    log.info("sfm: %s", describe_client(client))
+    where = "this process" if client is None else \
+        f"{client.scheduler.address}, {len(client.scheduler_info().get('workers', {}))} workers"
+    log.info("sfm: copies, features and matching as Dask tasks (%s)", where)
     return [("copies+features", lambda: features_on_cluster(client, photos, workspace, options)),
             ("matching", lambda: match_on_cluster(client, workspace, matcher, options))]
 
 
 def run_sfm(photo_dir: str | os.PathLike, workspace: str | os.PathLike,
             options: SfmOptions = SfmOptions(), progress: bool = False,
-            cluster: "ClusterSection | None" = None) -> SfmResult:
+            cluster: "ClusterSection | None" = None, open_client=None) -> SfmResult:
     """Photos in ``photo_dir`` -> a COLMAP workspace in ``workspace`` (see the module docstring).
     A rerun reuses the copies, the features and matches; it maps again unless the model of an
-    earlier run with the same photos and options is there. ``cluster``: where the Dask path
-    runs (``uses_dask``); None = a LocalCluster sized to the machine."""
+    earlier run with the same photos and options is there.
+
+    The Dask path (``uses_dask``) runs on ``cluster`` (None: a LocalCluster sized to the
+    machine), which ``open_client(cluster)`` opens: a context manager giving a
+    ``distributed.Client`` (or None: this process), normally
+    ``pipeline.commands.sfm.open_sfm_client`` (``pipeline.runner.cluster``'s, which this package
+    cannot import: the runner reads sfm workspaces). Without ``open_client`` the steps run
+    locally; ValueError if ``options.parallel`` is dask."""
     from tqdm import tqdm
 
     photos = scan_photos(photo_dir)
@@ -210,9 +228,13 @@ def run_sfm(photo_dir: str | os.PathLike, workspace: str | os.PathLike,
     matcher = choose_matcher(photos, options)
     seconds: dict[str, float] = {}
     bar = tqdm(total=5, desc="sfm", unit="step", disable=not progress)
+    if open_client is None and options.parallel == "dask":
+        raise ValueError("sfm parallel dask: run_sfm needs open_client (e.g. "
+                         "pipeline.commands.sfm.open_sfm_client)")
     with contextlib.ExitStack() as stack:
-        if uses_dask(options, cluster):
-            steps = _dask_steps(stack, photos, workspace, matcher, options, cluster, seconds)
+        if open_client is not None and uses_dask(options, cluster, len(photos.photos)):
+            steps = _dask_steps(stack, photos, workspace, matcher, options,
+                                open_client(cluster or _default_cluster()), seconds)
         else:
             steps = [("copies", lambda: write_copies(photos, workspace / IMAGES_DIR,
                                                      options.max_size_px)),
@@ -290,7 +312,7 @@ def _write_model(rec: "pycolmap.Reconstruction", folder: Path) -> None:
         rec.write_binary(str(partial))
 
 
-_PLACEMENT_SETTINGS = ("parallel", "feature_batch_photos", "match_batch_pairs")
+_PLACEMENT_SETTINGS = ("parallel", "feature_batch_photos", "match_batch_pairs", "dask_min_photos")
 """Options that say where the work runs, not what it makes: an earlier model stays valid."""
 
 

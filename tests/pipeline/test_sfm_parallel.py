@@ -18,6 +18,7 @@ from PIL import Image
 from pipeline.cli import main
 from pipeline.config import ClusterSection
 from pipeline.pycolmap_import import pycolmap
+from pipeline.commands.sfm import open_sfm_client
 from pipeline.sfm import SfmOptions, run_sfm
 from pipeline.sfm.parallel import BATCHES_DIR, BatchesFailed, match_on_cluster
 from pipeline.sfm.photos import camera_groups, scan_photos
@@ -98,14 +99,14 @@ def resumed_run(photos, scheduler, tmp_path_factory):
     (workspace / "images" / BROKEN).write_bytes(b"not a jpeg")
     cluster = ClusterSection(scheduler_address=scheduler)
     with pytest.raises(BatchesFailed) as failed:
-        run_sfm(photos, workspace, OPTIONS, cluster=cluster)
+        run_sfm(photos, workspace, OPTIONS, cluster=cluster, open_client=open_sfm_client)
     batches = workspace / BATCHES_DIR
     after_failure = sorted(p.name for p in batches.iterdir())
     (workspace / "images" / BROKEN).unlink()
     stale = batches / ".features-0123.tmp-dead.db"
     stale.write_bytes(b"half a database")
     with Lines() as lines:
-        result = run_sfm(photos, workspace, OPTIONS, cluster=cluster)
+        result = run_sfm(photos, workspace, OPTIONS, cluster=cluster, open_client=open_sfm_client)
     return workspace, str(failed.value), after_failure, result, lines
 
 
