@@ -22,7 +22,7 @@ from pipeline.commands.sfm import open_sfm_client
 from pipeline.sfm import SfmOptions, run_sfm
 from pipeline.sfm.parallel import BATCHES_DIR, BatchesFailed, match_on_cluster
 from pipeline.sfm.photos import camera_groups, scan_photos
-from pipeline.sfm.reconstruct import _start_afresh_if_settings_changed
+from pipeline.sfm.reconstruct import _start_afresh_if_settings_changed, uses_dask
 
 PHOTOS = Path(__file__).resolve().parents[1] / "data" / "caliterra" / "photos"
 OPTIONS = SfmOptions(max_size_px=320, feature_batch_photos=4, match_batch_pairs=20)
@@ -195,3 +195,15 @@ def test_contradictory_cluster_flags_are_a_usage_error(flags, message, tmp_path,
     assert main(["sfm", str(PHOTOS), str(tmp_path / "ws"), "--no-progress", *flags]) == 2
     assert message in capsys.readouterr().err
     assert not (tmp_path / "ws").exists()
+
+
+@pytest.mark.parametrize("parallel, cluster, photos, expected", [
+    ("auto", ClusterSection(n_workers=2), 40, True),          # a LocalCluster of 2 slots
+    ("auto", ClusterSection(n_workers=2), 15, False),         # too few photos to pay
+    ("auto", ClusterSection(n_workers=1), 400, False),        # one slot: COLMAP's threads
+    ("auto", ClusterSection(scheduler_address="tcp://head:8786"), 5, True),
+    ("auto", ClusterSection(scheduler_address="synchronous"), 400, False),
+    ("local", ClusterSection(scheduler_address="tcp://head:8786"), 400, False),
+    ("dask", ClusterSection(n_workers=1), 3, True)])
+def test_auto_runs_on_dask_where_it_pays(parallel, cluster, photos, expected):
+    assert uses_dask(SfmOptions(parallel=parallel), cluster, photos) is expected
