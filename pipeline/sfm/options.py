@@ -32,9 +32,18 @@ class SfmOptions:
     cores)."""
     parallel: Literal["auto", "local", "dask"] = "auto"
     """Where copies, features and matching run: local (this process, COLMAP's threads), dask
-    (batches as tasks of a Dask cluster, ``pipeline.sfm.parallel``), auto (PLACEHOLDER)."""
+    (batches as tasks of a Dask cluster, ``pipeline.sfm.parallel``), or auto: dask on the
+    cluster of a scheduler address, else dask on a LocalCluster when it has 2 task slots or more
+    and there are ``dask_min_photos`` photos, else local. Why (``bench/sfm_parallel.py``, 40
+    caliterra photos, copies at 1600 px, 2 cores): COLMAP's feature extraction here keeps about
+    one core busy whatever its num_threads (1 and 2 threads took the same time) and the copies
+    are a sequential loop, so 2 single-threaded workers did copies + features in 0.38 x the local
+    time (38.6 s vs 103 s); matching, already multi-threaded in COLMAP, took 0.90 x (within the
+    noise of a shared machine); a LocalCluster costs 3-5 s to start, which 12 photos at 480 px
+    (3 s of features) do not repay. Mapping stays local; every path registered 40/40."""
     dask_min_photos: int = 16
-    """parallel=auto on this machine: the fewest photos for which a LocalCluster is started."""
+    """parallel=auto without a scheduler address: the fewest photos for which a LocalCluster is
+    started (its 3-5 s start-up against about 1.5 s saved per photo at 1600 px on 2 cores)."""
     feature_batch_photos: int = 4
     """Dask: photos per copies-and-features task."""
     match_batch_pairs: int = 64

@@ -15,6 +15,9 @@ Steps, each skipped on a rerun when its output is complete (``workspace`` names 
    blocks); the residuals are reported (RMS, CE90, LE90). Without GPS the model stays in its
    own frame.
 
+Steps 1-3 run in this process (``pipeline.sfm.steps``) or as Dask tasks per batch
+(``pipeline.sfm.parallel``), as ``SfmOptions.parallel`` says (``uses_dask``).
+
 Convention: see ``pipeline.sfm.workspace`` (model + offset = CRS coordinates).
 """
 
