@@ -114,8 +114,8 @@ def register(subparsers) -> None:
     parser.add_argument("--parallel", default="auto", choices=("auto", "local", "dask"),
                         help="where copies, features and matching run: local (this process), "
                              "dask (batches as Dask tasks), auto (default: dask with --scheduler, "
-                             "--workers or --threads-per-worker, or from 16 photos on a "
-                             "LocalCluster of 2 or more workers; else local)")
+                             "--workers or --threads-per-worker, else local: on one machine "
+                             "COLMAP's threads already use every core)")
     parser.add_argument("--workers", type=positive_int("--workers"), metavar="N",
                         help="Dask: LocalCluster worker processes (default: sized to the machine)")
     parser.add_argument("--threads-per-worker", type=positive_int("--threads-per-worker"),

@@ -33,17 +33,15 @@ class SfmOptions:
     parallel: Literal["auto", "local", "dask"] = "auto"
     """Where copies, features and matching run: local (this process, COLMAP's threads), dask
     (batches as tasks of a Dask cluster, ``pipeline.sfm.parallel``), or auto: dask on the
-    cluster of a scheduler address, else dask on a LocalCluster when it has 2 task slots or more
-    and there are ``dask_min_photos`` photos, else local. Why (``bench/sfm_parallel.py``, 40
-    caliterra photos, copies at 1600 px, 2 cores): COLMAP's feature extraction here keeps about
-    one core busy whatever its num_threads (1 and 2 threads took the same time) and the copies
-    are a sequential loop, so 2 single-threaded workers did copies + features in 0.38 x the local
-    time (38.6 s vs 103 s); matching, already multi-threaded in COLMAP, took 0.90 x (within the
-    noise of a shared machine); a LocalCluster costs 3-5 s to start, which 12 photos at 480 px
-    (3 s of features) do not repay. Mapping stays local; every path registered 40/40."""
-    dask_min_photos: int = 16
-    """parallel=auto without a scheduler address: the fewest photos for which a LocalCluster is
-    started (its 3-5 s start-up against about 1.5 s saved per photo at 1600 px on 2 cores)."""
+    cluster of a scheduler address, else local. Why (``bench/sfm_parallel.py``, 40 caliterra
+    photos, copies at 1600 px, 2 cores): on one machine COLMAP already keeps every core busy in
+    feature extraction (2 threads runnable 88 % of the time) and in matching, so a LocalCluster
+    can only add the copies, a sequential loop locally (18 s of about 110 s), against its 3-5 s
+    start and the merge; the runs measured (copies + features 0.38 x, matching 0.90 x the local
+    time with 2 single-threaded workers; 1.45 x and 1.76 x with 1 worker of 2 threads) came
+    from a machine shared with other jobs (load 4-17) and do not separate that small gain from
+    the noise. The batches pay where there are more cores than one machine's: a cluster of
+    several machines. Every path registered the same 40 of 40 photos. Mapping stays local."""
     feature_batch_photos: int = 4
     """Dask: photos per copies-and-features task."""
     match_batch_pairs: int = 64
@@ -61,6 +59,6 @@ class SfmOptions:
             raise ValueError(f"sfm gps_accuracy_m must be > 0, got {self.gps_accuracy_m}")
         if self.parallel not in ("auto", "local", "dask"):
             raise ValueError(f"sfm parallel must be auto, local or dask, got {self.parallel!r}")
-        for name in ("feature_batch_photos", "match_batch_pairs", "dask_min_photos"):
+        for name in ("feature_batch_photos", "match_batch_pairs"):
             if getattr(self, name) < 1:
                 raise ValueError(f"sfm {name} must be >= 1, got {getattr(self, name)}")

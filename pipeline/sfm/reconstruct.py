@@ -167,20 +167,15 @@ def _default_cluster() -> "ClusterSection":
     return ClusterSection()
 
 
-def uses_dask(options: SfmOptions, cluster: "ClusterSection | None", num_photos: int) -> bool:
+def uses_dask(options: SfmOptions, cluster: "ClusterSection | None") -> bool:
     """Whether copies, features and matching run as Dask tasks: ``options.parallel``; auto
-    (see ``SfmOptions.parallel``): on the cluster of a scheduler address, else on a
-    LocalCluster when it has two task slots or more and there are ``dask_min_photos``."""
-    from pipeline.cluster_sizing import SYNCHRONOUS, local_sizing
+    (the reason: ``SfmOptions.parallel``) only on the cluster of a scheduler address."""
+    from pipeline.cluster_sizing import SYNCHRONOUS
 
     if options.parallel != "auto":
         return options.parallel == "dask"
     address = cluster.scheduler_address if cluster is not None else None
-    if address:
-        return address != SYNCHRONOUS
-    sizing = local_sizing(cluster or _default_cluster(), torch_threads=1)
-    return num_photos >= options.dask_min_photos and \
-        sizing.n_workers * sizing.threads_per_worker >= 2
+    return bool(address) and address != SYNCHRONOUS
 
 
 def _dask_steps(stack: contextlib.ExitStack, photos: PhotoFolder, workspace: Path, matcher: str,
@@ -235,7 +230,7 @@ def run_sfm(photo_dir: str | os.PathLike, workspace: str | os.PathLike,
         raise ValueError("sfm parallel dask: run_sfm needs open_client (e.g. "
                          "pipeline.commands.sfm.open_sfm_client)")
     with contextlib.ExitStack() as stack:
-        if open_client is not None and uses_dask(options, cluster, len(photos.photos)):
+        if open_client is not None and uses_dask(options, cluster):
             steps = _dask_steps(stack, photos, workspace, matcher, options,
                                 open_client(cluster or _default_cluster()), seconds)
         else:
@@ -315,7 +310,7 @@ def _write_model(rec: "pycolmap.Reconstruction", folder: Path) -> None:
         rec.write_binary(str(partial))
 
 
-_PLACEMENT_SETTINGS = ("parallel", "feature_batch_photos", "match_batch_pairs", "dask_min_photos")
+_PLACEMENT_SETTINGS = ("parallel", "feature_batch_photos", "match_batch_pairs")
 """Options that say where the work runs, not what it makes: an earlier model stays valid."""
 
 

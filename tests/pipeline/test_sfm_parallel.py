@@ -197,13 +197,24 @@ def test_contradictory_cluster_flags_are_a_usage_error(flags, message, tmp_path,
     assert not (tmp_path / "ws").exists()
 
 
-@pytest.mark.parametrize("parallel, cluster, photos, expected", [
-    ("auto", ClusterSection(n_workers=2), 40, True),          # a LocalCluster of 2 slots
-    ("auto", ClusterSection(n_workers=2), 15, False),         # too few photos to pay
-    ("auto", ClusterSection(n_workers=1), 400, False),        # one slot: COLMAP's threads
-    ("auto", ClusterSection(scheduler_address="tcp://head:8786"), 5, True),
-    ("auto", ClusterSection(scheduler_address="synchronous"), 400, False),
-    ("local", ClusterSection(scheduler_address="tcp://head:8786"), 400, False),
-    ("dask", ClusterSection(n_workers=1), 3, True)])
-def test_auto_runs_on_dask_where_it_pays(parallel, cluster, photos, expected):
-    assert uses_dask(SfmOptions(parallel=parallel), cluster, photos) is expected
+@pytest.mark.parametrize("parallel, cluster, expected", [
+    ("auto", None, False),                                     # one machine: COLMAP's threads
+    ("auto", ClusterSection(n_workers=2), False),
+    ("auto", ClusterSection(scheduler_address="tcp://head:8786"), True),
+    ("auto", ClusterSection(scheduler_address="synchronous"), False),
+    ("local", ClusterSection(scheduler_address="tcp://head:8786"), False),
+    ("dask", None, True)])
+def test_auto_runs_on_dask_only_on_a_cluster(parallel, cluster, expected):
+    assert uses_dask(SfmOptions(parallel=parallel), cluster) is expected
+
+
+def test_sizing_a_local_cluster_on_the_command_line_asks_for_dask():
+    from argparse import Namespace
+
+    from pipeline.commands.sfm import cluster_from_args
+
+    args = Namespace(parallel="auto", workers=2, threads_per_worker=None, scheduler=None)
+    parallel, cluster = cluster_from_args(args)
+    assert parallel == "dask" and (cluster.n_workers, cluster.threads_per_worker) == (2, 1)
+    assert cluster_from_args(Namespace(parallel="auto", workers=None, threads_per_worker=None,
+                                       scheduler=None)) == ("auto", None)
