@@ -1,0 +1,64 @@
+"""The settings of ``d2hc sfm`` (``SfmOptions``)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+
+@dataclass(frozen=True)
+class SfmOptions:
+    """Settings of ``d2hc sfm``."""
+
+    max_size_px: int = 1600
+    """Longest side of the copies that features are found on and that MVS reads."""
+    matcher: Literal["auto", "exhaustive", "spatial", "sequential"] = "auto"
+    """auto: exhaustive up to exhaustive_max_photos, else spatial (GPS) or sequential."""
+    exhaustive_max_photos: int = 60
+    """Largest set matched exhaustively under matcher=auto."""
+    spatial_neighbors: int = 30
+    """Spatial matching: each photo is matched with this many nearest photos by GPS."""
+    mapper: Literal["incremental", "global"] = "incremental"
+    """COLMAP's incremental mapper, or GLOMAP's global one."""
+    camera_model: str = "SIMPLE_RADIAL"
+    """The lens model of every camera (undistorted by ``d2hc run``)."""
+    max_num_features: int = 8192
+    """SIFT features per photo at most."""
+    gps_accuracy_m: float = 10.0
+    """RANSAC threshold of the GPS alignment: consumer GPS in photos' EXIF is off by metres
+    (caliterra's compact camera: ~10 m between consecutive photos)."""
+    num_threads: int = -1
+    """Threads of every COLMAP step (-1: all cores; on Dask, each task's share of its host's
+    cores)."""
+    parallel: Literal["auto", "local", "dask"] = "auto"
+    """Where copies, features and matching run: local (this process, COLMAP's threads), dask
+    (batches as tasks of a Dask cluster, ``pipeline.sfm.parallel``), or auto: dask on the
+    cluster of a scheduler address, else local. Why (``bench/sfm_parallel.py``, 40 caliterra
+    photos, copies at 1600 px, 2 cores): on one machine COLMAP already keeps every core busy in
+    feature extraction (2 threads runnable 88 % of the time) and in matching, so a LocalCluster
+    can only add the copies, a sequential loop locally (18 s of about 110 s), against its 3-5 s
+    start and the merge; the runs measured (copies + features 0.38 x, matching 0.90 x the local
+    time with 2 single-threaded workers; 1.45 x and 1.76 x with 1 worker of 2 threads) came
+    from a machine shared with other jobs (load 4-17) and do not separate that small gain from
+    the noise. The batches pay where there are more cores than one machine's: a cluster of
+    several machines. Every path registered the same 40 of 40 photos. Mapping stays local."""
+    feature_batch_photos: int = 4
+    """Dask: photos per copies-and-features task."""
+    match_batch_pairs: int = 64
+    """Dask: image pairs per matching task."""
+
+    def __post_init__(self) -> None:
+        if self.max_size_px < 64:
+            raise ValueError(f"sfm max_size_px must be >= 64, got {self.max_size_px}")
+        if self.matcher not in ("auto", "exhaustive", "spatial", "sequential"):
+            raise ValueError(f"sfm matcher must be auto, exhaustive, spatial or sequential, got "
+                             f"{self.matcher!r}")
+        if self.mapper not in ("incremental", "global"):
+            raise ValueError(f"sfm mapper must be incremental or global, got {self.mapper!r}")
+        if not self.gps_accuracy_m > 0:
+            raise ValueError(f"sfm gps_accuracy_m must be > 0, got {self.gps_accuracy_m}")
+        if self.parallel not in ("auto", "local", "dask"):
+            raise ValueError(f"sfm parallel must be auto, local or dask, got {self.parallel!r}")
+        for name in ("feature_batch_photos", "match_batch_pairs"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"sfm {name} must be >= 1, got {getattr(self, name)}")
