@@ -36,6 +36,7 @@ from pipeline.product_eval import evaluate_dsm, evaluate_ortho
 from pipeline.readers import read_scene
 from pipeline.runner import run_pipeline
 from pipeline.runner.true_depth import seed_true_depth
+from pipeline.stages.registry import REGISTRY
 from pipeline.store import RunStore
 from pipeline.synth import synthesize_scene
 
@@ -48,7 +49,7 @@ def evaluate(scene_dir: Path, run_dir: Path, overrides: list[str], ground_truth:
     if ground_truth:
         seed_true_depth(scene, run_dir, config)
     summary = run_pipeline(scene_dir, run_dir, config)
-    store = RunStore.open(run_dir)
+    store = RunStore.open(run_dir, REGISTRY)
     preds, gts = [], []
     for i, view in enumerate(scene.views):
         preds.append(store.read("depth", i).ravel())

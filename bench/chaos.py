@@ -40,7 +40,8 @@ import psutil
 
 from pipeline.io.ply_merge import read_ply_header
 from pipeline.run_folder import read_tile_plan
-from pipeline.store import ARRAYS, CorruptChunkError, RunStore
+from pipeline.stages.registry import REGISTRY
+from pipeline.store import CorruptChunkError, RunStore
 from pipeline.synth import synthesize_scene
 
 STAGES = ("infer", "filter", "fuse")
@@ -149,9 +150,9 @@ def chunk_files(out: Path) -> dict[str, bytes]:
 
 
 def bad_checksums(out: Path) -> int:
-    store = RunStore.open(out)
+    store = RunStore.open(out, REGISTRY)
     bad = 0
-    for spec in ARRAYS:
+    for spec in REGISTRY.arrays:
         for view in range(store.shape[0]):
             try:
                 store.read(spec.name, view)

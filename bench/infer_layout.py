@@ -21,6 +21,7 @@ from pathlib import Path
 
 from pipeline.config import load_run_config
 from pipeline.runner import run_pipeline
+from pipeline.stages.registry import REGISTRY
 from pipeline.store import RunStore
 from pipeline.synth import synthesize_scene
 
@@ -36,7 +37,7 @@ def run_layout(scene: Path, work: Path, workers: int, threads: int, depths: int)
     summary = run_pipeline(scene, out, config)
     infer = next(s for s in summary.stages if s.stage == "infer")
     reports = [r for r in summary.reports if r.stage == "infer"]
-    store = RunStore.open(out)
+    store = RunStore.open(out, REGISTRY)
     first_of_worker, warm = {}, []
     for report in sorted(reports, key=lambda r: r.started):
         for v in report.computed:

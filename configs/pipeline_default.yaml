@@ -232,6 +232,9 @@ cluster:
   infer_views_per_task: 2
   # Views per filter task.
   filter_views_per_task: 4
+  # Tiles per fuse task (neighbours in the plan): a task reads and back-projects each of its
+  # tiles' views once, however many of its tiles the view feeds.
+  fuse_tiles_per_task: 4
   # Dask retries of a task that raised (per-view errors are recorded, not raised).
   task_retries: 1
   # When resuming, read back the chunks of views marked done and redo damaged ones.

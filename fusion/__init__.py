@@ -10,10 +10,10 @@ from fusion.backproject import ViewPoints, backproject, concat_view_points, view
 from fusion.consistency import FilterConfig, FilterResult, check_consistency, filter_depth
 from fusion.normals import normals_from_depth
 from fusion.reprojection import Reprojection, reproject, stack_depth_maps
-from fusion.tile_cloud import TileCloud, merge_keys, view_part, voxel_average
+from fusion.tile_cloud import TileAssembler, TileCloud, merge_keys, view_part, voxel_average
 
 __all__ = [
     "FilterConfig", "FilterResult", "Reprojection", "ViewPoints", "backproject",
     "check_consistency", "concat_view_points", "filter_depth", "normals_from_depth", "reproject",
-    "stack_depth_maps", "view_points", "TileCloud", "merge_keys", "view_part", "voxel_average",
+    "stack_depth_maps", "view_points", "TileAssembler", "TileCloud", "merge_keys", "view_part", "voxel_average",
 ]

@@ -115,6 +115,19 @@ class FilterConfig:
         return self.check == "dynamic" and self.dynamic_tau_scaling == "in_frame"
 
 
+def median_valid_depth(depth: torch.Tensor) -> float | None:
+    """The median of the pixels of ``depth`` (H, W) that have one (> 0); None when none has."""
+    valid = depth[depth > 0]
+    return float(valid.median()) if len(valid) else None
+
+
+def depth_steps_lambda(depth_steps: float, relative_step: float) -> float:
+    """The dynamic check's lambda at which a relative depth error of ``depth_steps`` depth
+    hypothesis steps (each ``relative_step`` of the depth: step / depth) costs as much as one
+    pixel of reprojection error: 1 / (depth_steps * relative_step)."""
+    return 1.0 / (depth_steps * relative_step)
+
+
 @dataclass(frozen=True)
 class Consistency:
     """Outcome of a check on reprojection errors.

@@ -15,7 +15,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from fusion.backproject import ViewPoints
-from fusion.voxel import VoxelGroups
+from fusion.voxel import VoxelGroups, voxel_centres, voxel_index
 
 
 def merge_keys(view: int, pixel_index: np.ndarray) -> np.ndarray:
@@ -103,3 +103,51 @@ def voxel_average(cloud: TileCloud, voxels: np.ndarray) -> TileCloud:
         normals=normals, c_geo=groups.mean(cloud.c_geo).astype(np.float32),
         num_consistent=groups.max(cloud.num_consistent), keys=first)
     return averaged.take(np.argsort(first, kind="stable"))
+
+
+class TileAssembler:
+    """The clouds of several tiles of one grid, filled view after view: each view is
+    back-projected once (``fusion.backproject.view_points``) and its points are split among
+    the tiles by ownership.
+
+    Ownership: a point belongs to the tile whose core holds it (``grid.tile_of_points``); with
+    voxels (``voxel_size_m``) to the tile whose core holds its voxel's centre (the voxel index
+    of ``fusion.voxel.voxel_index`` in the ground frame), and each voxel becomes one point
+    (``voxel_average``). So tiles hold no point twice and merged tiles have no seam.
+
+    ``grid``: a ``tiling.TileGrid``; ``tiles``: the flat indices of the tiles to fill. Views
+    must be added in ascending order (the merge-key order of each tile's cloud).
+    """
+
+    def __init__(self, grid, tiles, voxel_size_m: float | None, colors: bool, normals: bool):
+        self.grid, self.voxel_size_m = grid, voxel_size_m
+        self.colors, self.normals = colors, normals
+        self._parts: dict[int, list[TileCloud]] = {int(t): [] for t in tiles}
+        self._voxels: dict[int, list[np.ndarray]] = {int(t): [] for t in tiles}
+
+    def owners(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """((P,) int64 owning tile of each of (P, 3) world ``points``, (P, 3) int64 voxel of
+        each point or None without voxels)."""
+        if self.voxel_size_m is None:
+            return self.grid.tile_of_points(points), None
+        cells = voxel_index(self.grid.frame.to_ground(points), self.voxel_size_m)
+        centres = voxel_centres(cells, self.voxel_size_m)
+        return self.grid.tile_of_uv(centres[:, :2]), cells
+
+    def add_view(self, vp: ViewPoints, view: int, tiles) -> None:
+        """Give each of ``tiles`` (flat indices this assembler fills) the points of view
+        ``view`` (``vp``) that it owns."""
+        owner, cells = self.owners(vp.points.numpy())
+        for tile in tiles:
+            keep = owner == tile
+            self._parts[int(tile)].append(view_part(vp, view, keep))
+            if cells is not None:
+                self._voxels[int(tile)].append(cells[keep])
+
+    def cloud(self, tile: int) -> TileCloud:
+        """The cloud of ``tile``: its points in merge-key order, one per voxel with voxels."""
+        cloud = concat(self._parts[int(tile)], self.colors, self.normals)
+        voxels = self._voxels[int(tile)]
+        if self.voxel_size_m is not None and voxels:
+            cloud = voxel_average(cloud, np.concatenate(voxels))
+        return cloud

@@ -1,8 +1,9 @@
 """Typed configuration of a run (``configs/pipeline_default.yaml`` holds the defaults).
 
-Sections map onto stages; ``STAGE_SECTIONS`` says which sections each stage's fingerprint in
-the run store (``pipeline.store.STAGES``) covers, so changing a value refuses to resume a run
-whose results it would change:
+Sections map onto stages; each stage declares which sections (and fields of others) its
+fingerprint in the run store covers (``pipeline.stages.<name>``: ``config_sections``,
+``config_fields``, ``config_skipped``), so changing a value refuses to resume a run whose
+results it would change:
 
     config/infer   scene (less scene.crs), model (less model.checkpoint,
                    model.narrow_checkpoint, model.device,
@@ -17,6 +18,7 @@ whose results it would change:
     config/fuse    fuse
     config/merge   merge
     config/dsm     dsm
+    config/ortho   ortho
 
 ``cluster`` says where tasks run and is never fingerprinted. Values can be overridden from the
 command line with ``--set section.key=value``.
@@ -369,6 +371,9 @@ class ClusterSection:
     (raise it when a view takes well under 0.2 s)."""
     filter_views_per_task: int = 4
     """Views per filter task."""
+    fuse_tiles_per_task: int = 4
+    """Tiles per fuse task (neighbours in the plan): a task reads and back-projects each of
+    its tiles' views once, however many of its tiles the view feeds."""
     task_retries: int = 1
     """Dask retries of a task that raised (per-view errors are recorded, not raised)."""
     verify_on_resume: bool = True
@@ -378,7 +383,8 @@ class ClusterSection:
         for name in ("n_workers", "task_retries"):
             if getattr(self, name) < 0:
                 raise ValueError(f"cluster.{name} must be >= 0, got {getattr(self, name)}")
-        for name in ("threads_per_worker", "infer_views_per_task", "filter_views_per_task"):
+        for name in ("threads_per_worker", "infer_views_per_task", "filter_views_per_task",
+                     "fuse_tiles_per_task"):
             if getattr(self, name) < 1:
                 raise ValueError(f"cluster.{name} must be >= 1, got {getattr(self, name)}")
         if (self.adapt_min is None) != (self.adapt_max is None):
@@ -418,40 +424,22 @@ class RunConfig:
     cluster: ClusterSection = field(default_factory=ClusterSection)
 
 
-# Fingerprint name in pipeline.store.STAGES -> the config sections it covers.
-STAGE_SECTIONS = {
-    "config/infer": ("scene", "model"),
-    "config/filter": ("filter", "ground"),
-    "config/tile": ("tile",),
-    "config/fuse": ("fuse",),
-    "config/merge": ("merge",),
-    "config/dsm": ("dsm",),
-    "config/ortho": ("ortho",),
-}
-# How a stage runs, not what it computes (precision and compilation move depth only within the
-# fast path's tested bounds): left out of its fingerprint.
-_UNFINGERPRINTED = {"model": ("checkpoint", "narrow_checkpoint", "device", "torch_threads",
-                              "precision", "compile"),
-                    "scene": ("crs",)}
-# Fields a later stage's fingerprint covers although their section belongs to another: the CRS
-# sets the ground frame (view bounds are recorded in it); the DSM cell sets the tile edges.
-_ALSO_COVERED = {"config/filter": {"scene": ("crs",)},
-                 "config/tile": {"dsm": ("enabled", "cell_m", "gsd_multiple")}}
-
-
-def stage_config(config: RunConfig, name: str) -> dict:
-    """The part of ``config`` that fingerprint ``name`` (e.g. "config/filter") covers."""
+def stage_config(config: RunConfig, stage) -> dict:
+    """The part of ``config`` that the fingerprint of ``stage`` (a ``pipeline.stages.spec.Stage``)
+    covers: its ``config_sections`` less its ``config_skipped`` fields, and its
+    ``config_fields`` of other sections. The plane sweep's settings count only when it is the
+    estimator."""
     from configs.loader import to_dict
 
     out = {}
-    for section in STAGE_SECTIONS[name]:
+    for section in stage.config_sections:
         values = to_dict(getattr(config, section))
-        for skipped in _UNFINGERPRINTED.get(section, ()):
+        for skipped in stage.config_skipped.get(section, ()):
             values.pop(skipped)
         if section == "model" and config.model.estimator != "planesweep":
             values.pop("planesweep")   # settings of an estimator that does not run
         out[section] = values
-    for section, names in _ALSO_COVERED.get(name, {}).items():
+    for section, names in stage.config_fields.items():
         values = to_dict(getattr(config, section))
         out[f"{section}:{','.join(names)}"] = {n: values[n] for n in names}
     return out

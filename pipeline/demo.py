@@ -77,6 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     from pipeline.product_eval import evaluate_dsm, evaluate_ortho
     from pipeline.report import write_report
     from pipeline.runner import run_pipeline
+    from pipeline.stages.registry import REGISTRY
     from pipeline.store import IncompatibleStoreError
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s",
@@ -122,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  orthophoto against the true one: mean |colour error| {ortho['mae']:.1f} / 255, "
               f"SSIM {ortho['ssim']:.3f}; it colours {ortho['coverage']:.1%} of the DSM's cells")
     write_text_atomic(run_dir / "eval.json", json.dumps(quality, indent=1))
-    print(f"  report: {write_report(run_dir)}")
+    print(f"  report: {write_report(run_dir, REGISTRY)}")
     return summary.exit_status
 
 

@@ -1,7 +1,7 @@
 """The raster products against ground truth: a DSM against a ground-truth cloud rasterised on
 its grid, an orthophoto against the synthetic generator's true orthophoto.
 
-The DSM's tags (``pipeline.runner.raster_stages``) hold its product frame, so a cloud in the
+The DSM's tags (``pipeline.io.geotiff``, written by ``pipeline.stages.dsm``) hold its product frame, so a cloud in the
 scene's file coordinates is mapped onto the raster's grid exactly as the fused points were.
 """
 
@@ -13,15 +13,15 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.io.geotiff import read_raster
+from pipeline.io.geotiff import GSD_TAG, PERCENTILE_TAG, PRODUCT_FRAME_TAG, read_raster
 from tiling import ProductFrame
 
 
 def _product_frame(path: Path, tags: dict) -> ProductFrame:
     try:
-        return ProductFrame.from_dict(json.loads(tags["D2HC_PRODUCT_FRAME"]))
+        return ProductFrame.from_dict(json.loads(tags[PRODUCT_FRAME_TAG]))
     except (KeyError, ValueError, TypeError) as exc:
-        raise ValueError(f"{path}: no readable D2HC_PRODUCT_FRAME tag (is it a d2hc DSM or "
+        raise ValueError(f"{path}: no readable {PRODUCT_FRAME_TAG} tag (is it a d2hc DSM or "
                          f"orthophoto?): {exc}") from exc
 
 
@@ -33,10 +33,10 @@ def _gsd(path: Path, tags: dict, gt_path: Path, gsd_m: float | None) -> float:
     meta = gt_path.parent / "synth_meta.json"
     if meta.is_file():
         return float(json.loads(meta.read_text())["gsd_m"])
-    if "D2HC_GSD_M" in tags:
-        return float(tags["D2HC_GSD_M"])
+    if GSD_TAG in tags:
+        return float(tags[GSD_TAG])
     raise ValueError(f"{path}: no ground sample distance known (no synth_meta.json beside "
-                     f"{gt_path}, no D2HC_GSD_M tag); pass --gsd")
+                     f"{gt_path}, no {GSD_TAG} tag); pass --gsd")
 
 
 def evaluate_dsm(dsm_path: str | os.PathLike, gt_path: str | os.PathLike,
@@ -52,7 +52,7 @@ def evaluate_dsm(dsm_path: str | os.PathLike, gt_path: str | os.PathLike,
     frame = _product_frame(dsm_path, tags)
     heights = np.asarray(data, dtype=np.float64)      # nodata reads as NaN
     gt = frame.from_file(read_ply(gt_path).points)
-    percentile = float(tags.get("D2HC_PERCENTILE", 90.0))
+    percentile = float(tags.get(PERCENTILE_TAG, 90.0))
     truth, _ = cell_heights(gt[:, :2], gt[:, 2], grid, percentile)
     gsd = _gsd(dsm_path, tags, gt_path, gsd_m)
     return {"dsm": str(dsm_path), "gt": str(gt_path), "gsd_m": gsd, "cell_m": grid.cell_m,

@@ -8,8 +8,10 @@ remaining keys at that rate; the run's is the sum over the stages (they share th
 on GPU workers has slots of its own and overlaps filter, so the longer of the two counts).
 Stages that have no finished task in this run yet are named instead of estimated.
 
-Outside ``pipeline.runner`` (it reads the folder through ``pipeline.run_folder``), so that the
-run report, which the runner's last stage writes, can show it.
+The stages, their keys and totals come from the registry it is handed
+(``pipeline.stages.registry.REGISTRY``, or one with more stages). Outside ``pipeline.runner``
+(it reads the folder through ``pipeline.run_folder``), so that the run report, which the
+runner's last stage writes, can show it.
 """
 
 from __future__ import annotations
@@ -23,7 +25,8 @@ from pathlib import Path
 
 from pipeline.run_folder import (TASK_LOG_FILE, TilePlan, driver_alive, read_run_state,
                                  read_tile_plan)
-from pipeline.store import STAGES, FailureRecord, RunStore
+from pipeline.stages.spec import Registry
+from pipeline.store import FailureRecord, RunStore
 
 _SCHEDULER_THREADS = re.compile(r"(\d+) workers, (\d+) threads")
 
@@ -57,18 +60,12 @@ class RunStatus:
     error: str | None = None
 
 
-def stage_totals(num_views: int, plan: TilePlan | None, config: dict) -> dict[str, int | None]:
-    """Keys each stage has when complete (None: not known before the tile stage).
-
-    ``config`` is the run's resolved config as a dict (``RunStore.config``). When on, the dsm
-    stage has a key per tile plus the mosaic, the ortho stage also the gains; else none.
-    """
-    rasters = None if plan is None else (len(plan.tiles) if plan.raster is not None else 0)
-    ortho_on = config.get("ortho", {}).get("enabled", True)
-    return {"infer": num_views, "filter": num_views, "tile": 1,
-            "fuse": None if plan is None else len(plan.tiles), "merge": 1,
-            "dsm": rasters and rasters + 1, "ortho": rasters and (rasters + 2 if ortho_on else 0),
-            "report": 1}
+def stage_totals(registry: Registry, num_views: int, plan: TilePlan | None,
+                 config: dict) -> dict[str, int | None]:
+    """Keys each stage of ``registry`` has when complete (None: not known before the tile
+    stage; ``Stage.total``). ``config`` is the run's resolved config as a dict
+    (``RunStore.config``)."""
+    return {stage.name: stage.total(num_views, plan, config) for stage in registry}
 
 
 def run_task_lines(out: Path, started_unix: float | None) -> list[dict]:
@@ -123,10 +120,11 @@ def _gpu_slots(state: dict, config: dict) -> int | None:
     return None
 
 
-def run_status(out: str | os.PathLike) -> RunStatus:
-    """Read the state of run folder ``out``; FileNotFoundError when it holds no run store."""
+def run_status(out: str | os.PathLike, registry: Registry) -> RunStatus:
+    """Read the state of run folder ``out``, whose stages are ``registry``'s;
+    FileNotFoundError when it holds no run store."""
     out = Path(out)
-    store = RunStore.open(out)
+    store = RunStore.open(out, registry)
     state = read_run_state(out) or {}
     started = state.get("started_unix")
     running = driver_alive(state)
@@ -136,11 +134,11 @@ def run_status(out: str | os.PathLike) -> RunStatus:
     now = time.time()
     end = now if running else state.get("finished_unix") or now
     plan = read_tile_plan(out) if store.is_done("tile", "run") else None
-    totals = stage_totals(store.shape[0], plan, store.config)
+    totals = stage_totals(registry, store.shape[0], plan, store.config)
     lines = run_task_lines(out, started)
     slots, gpu_slots = task_slots(state, lines), _gpu_slots(state, store.config)
     stages = []
-    for spec, (stage, done, failed, _) in zip(STAGES, store.summary()):
+    for stage, done, failed, _ in store.summary():
         per_key = seconds_per_key(lines, stage)
         stage_slots = gpu_slots if stage == "infer" and gpu_slots else slots
         rate = stage_slots / per_key if per_key else None
@@ -154,9 +152,10 @@ def run_status(out: str | os.PathLike) -> RunStatus:
     if label == "running":
         known = {s.stage: s.eta_s for s in stages if s.eta_s is not None}
         unknown = tuple(s.stage for s in stages if s.eta_s is None)
-        view = [known[s] for s in ("infer", "filter") if s in known]
+        by_view = {s.name for s in registry if s.keyed_by == "view"}   # one graph: they overlap
+        view = [known[s] for s in registry.names if s in by_view and s in known]
         eta = ((max(view) if gpu_slots else sum(view)) if view else 0.0) + sum(
-            known.get(s.stage, 0.0) for s in stages if s.stage not in ("infer", "filter"))
+            known.get(s.stage, 0.0) for s in stages if s.stage not in by_view)
     return RunStatus(out=out, state=label, started_unix=started,
                      elapsed_s=None if started is None else end - started, stages=tuple(stages),
                      failures=tuple(store.failures()), eta_s=eta, eta_unknown=unknown,

@@ -38,57 +38,10 @@ import zarr
 from zarr.codecs import Crc32cCodec, ZstdCodec
 
 from pipeline.io.atomic import atomic_folder, remove_folder, write_text_atomic
+from pipeline.stages.spec import ArraySpec, Registry
 
 STORE_FORMAT = 1
 _KEY = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
-
-
-@dataclass(frozen=True)
-class StageSpec:
-    """A pipeline stage as the store sees it."""
-
-    name: str
-    keyed_by: Literal["view", "tile", "run"]
-    """view: keys are view indices; tile: tile ids (``t_003_007``); run: one key for the whole run."""
-    inputs: tuple[str, ...]
-    """Fingerprints this stage depends on directly; it also depends on every earlier stage."""
-
-
-@dataclass(frozen=True)
-class ArraySpec:
-    """A per-view array: shape (V, H, W) when ``item_shape`` is None, else (V, *item_shape)."""
-
-    name: str
-    stage: str
-    dtype: str
-    item_shape: tuple[int, ...] | None
-    fill_value: float | int | bool
-
-
-STAGES = (
-    StageSpec("infer", "view", ("scene", "checkpoint", "config/infer")),
-    StageSpec("filter", "view", ("config/filter",)),
-    StageSpec("tile", "run", ("config/tile",)),
-    StageSpec("fuse", "tile", ("config/fuse",)),
-    StageSpec("merge", "run", ("config/merge",)),
-    # keys: tile ids, and "mosaic" for the raster of the whole scene
-    StageSpec("dsm", "tile", ("config/dsm",)),
-    StageSpec("ortho", "tile", ("config/ortho",)),
-    StageSpec("report", "run", ()),
-)
-STAGE_NAMES = tuple(s.name for s in STAGES)
-FINGERPRINT_NAMES = tuple(n for s in STAGES for n in s.inputs)
-
-ARRAYS = (
-    ArraySpec("depth", "infer", "float32", None, 0.0),
-    ArraySpec("prob", "infer", "float32", None, 0.0),
-    ArraySpec("filtered_depth", "filter", "float32", None, 0.0),
-    ArraySpec("mask", "filter", "bool", None, False),
-    ArraySpec("c_geo", "filter", "float32", None, 0.0),
-    ArraySpec("num_consistent", "filter", "uint8", None, 0),
-    ArraySpec("ground_bounds", "filter", "float64", (4,), float("nan")),  # u0, v0, u1, v1
-    ArraySpec("num_points", "filter", "int64", (), 0),
-)
 
 
 class IncompatibleStoreError(ValueError):
@@ -117,17 +70,6 @@ class FailureRecord:
     pid: int
 
 
-def _stage(name: str) -> StageSpec:
-    for spec in STAGES:
-        if spec.name == name:
-            return spec
-    raise ValueError(f"unknown stage {name!r}; stages are {', '.join(STAGE_NAMES)}")
-
-
-def _stage_arrays(stage: str) -> tuple[ArraySpec, ...]:
-    return tuple(a for a in ARRAYS if a.stage == stage)
-
-
 def _now_utc() -> str:
     return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
 
@@ -148,28 +90,40 @@ def _json_ready(config: dict, what: str) -> dict:
     return json.loads(json.dumps(config, default=default))
 
 
-def _check_fingerprints(fingerprints: dict) -> dict[str, str]:
-    missing = [n for n in FINGERPRINT_NAMES if n not in fingerprints]
-    unknown = [n for n in fingerprints if n not in FINGERPRINT_NAMES]
+def _check_fingerprints(fingerprints: dict, registry: Registry) -> dict[str, str]:
+    names = registry.fingerprint_names
+    missing = [n for n in names if n not in fingerprints]
+    unknown = [n for n in fingerprints if n not in names]
     if missing or unknown:
         raise ValueError(f"run store fingerprints: missing {missing}, unknown {unknown}; "
-                         f"expected exactly {list(FINGERPRINT_NAMES)}")
-    return {n: str(fingerprints[n]) for n in FINGERPRINT_NAMES}
+                         f"expected exactly {list(names)}")
+    return {n: str(fingerprints[n]) for n in names}
 
 
 class RunStore:
-    """Handle on a run folder; cheap to create, pickles as its path."""
+    """Handle on a run folder; cheap to create, pickles as its path and stage registry.
 
-    def __init__(self, path: str | Path):
+    ``registry``: the stages (``pipeline.stages.registry.REGISTRY``, or one with more): their
+    order, keys, fingerprints and per-view arrays.
+    """
+
+    def __init__(self, path: str | Path, registry: Registry):
         self.path = Path(path)
+        self.registry = registry
         self._group = None
         self._arrays: dict = {}
 
     def __getstate__(self) -> dict:
-        return {"path": str(self.path)}
+        return {"path": str(self.path), "registry": self.registry}
 
     def __setstate__(self, state: dict) -> None:
-        self.__init__(state["path"])
+        self.__init__(state["path"], state["registry"])
+
+    def _stage(self, name: str):
+        return self.registry[name]
+
+    def _stage_arrays(self, stage: str) -> tuple[ArraySpec, ...]:
+        return tuple(a for a in self.registry.arrays if a.stage == stage)
 
     def __repr__(self) -> str:
         return f"RunStore({str(self.path)!r})"
@@ -180,21 +134,22 @@ class RunStore:
 
     # --- creation and opening -------------------------------------------------------------
     @classmethod
-    def create_or_open(cls, path: str | Path, num_views: int, height: int, width: int,
-                       fingerprints: dict, config: dict, restart_from: str | None = None) -> "RunStore":
+    def create_or_open(cls, path: str | Path, registry: Registry, num_views: int, height: int,
+                       width: int, fingerprints: dict, config: dict,
+                       restart_from: str | None = None) -> "RunStore":
         """Create the store, or open an existing one made for the same inputs (driver only).
 
         An existing store must have the same (V, H, W). When an input fingerprint changed,
         this raises ``IncompatibleStoreError`` naming the stages it invalidates, unless
-        ``restart_from`` names that stage or an earlier one: that stage's and later stages'
-        markers are cleared and the new fingerprints recorded. ``restart_from`` also redoes
-        stages whose inputs did not change.
+        ``restart_from`` names a stage whose downstream (``Registry.downstream``) holds every
+        stage the change invalidates: the markers of those stages are cleared and the new
+        fingerprints recorded. ``restart_from`` also redoes stages whose inputs did not change.
         """
-        fingerprints = _check_fingerprints(fingerprints)
+        fingerprints = _check_fingerprints(fingerprints, registry)
         config = _json_ready(config, "run store config")
         if restart_from is not None:
-            _stage(restart_from)
-        store = cls(path)
+            registry[restart_from]
+        store = cls(path, registry)
         if not (store.zarr_path / "zarr.json").exists():
             store._create(num_views, height, width, fingerprints, config)
             return store
@@ -210,9 +165,9 @@ class RunStore:
         return store
 
     @classmethod
-    def open(cls, path: str | Path) -> "RunStore":
+    def open(cls, path: str | Path, registry: Registry) -> "RunStore":
         """Open an existing store (workers, ``d2hc status``); FileNotFoundError when there is none."""
-        store = cls(path)
+        store = cls(path, registry)
         store._open_group()
         return store
 
@@ -225,11 +180,12 @@ class RunStore:
             shutil.rmtree(self.path / stale, ignore_errors=True)
         attrs = {"d2hc_run_store": STORE_FORMAT, "num_views": int(num_views), "height": int(height),
                  "width": int(width), "config": config,
-                 "stages": {s.name: {n: fingerprints[n] for n in s.inputs} for s in STAGES}}
+                 "stages": {s.name: {n: fingerprints[n] for n in s.fingerprints}
+                            for s in self.registry}}
         try:
             with atomic_folder(self.zarr_path, replace=False) as tmp:
                 group = zarr.open_group(tmp, mode="w-", zarr_format=3, attributes=attrs)
-                for spec in ARRAYS:
+                for spec in self.registry.arrays:
                     item = (int(height), int(width)) if spec.item_shape is None else spec.item_shape
                     group.create_array(spec.name, shape=(int(num_views), *item), chunks=(1, *item),
                                        dtype=spec.dtype, fill_value=spec.fill_value,
@@ -282,11 +238,12 @@ class RunStore:
 
     def changed_inputs(self, fingerprints: dict) -> dict[str, list[str]]:
         """Per stage with a change, the names of its direct inputs whose fingerprint differs."""
-        fingerprints = _check_fingerprints(fingerprints)
+        fingerprints = _check_fingerprints(fingerprints, self.registry)
         recorded = self.recorded_fingerprints()
         out = {}
-        for spec in STAGES:
-            changed = [n for n in spec.inputs if recorded.get(spec.name, {}).get(n) != fingerprints[n]]
+        for spec in self.registry:
+            changed = [n for n in spec.fingerprints
+                       if recorded.get(spec.name, {}).get(n) != fingerprints[n]]
             if changed:
                 out[spec.name] = changed
         return out
@@ -295,58 +252,67 @@ class RunStore:
         """Record the fingerprints of stages that a store made by an older d2hc does not know
         (they never ran there, so nothing of theirs can be stale)."""
         recorded = self.recorded_fingerprints()
-        new = [s for s in STAGES if s.name not in recorded]
+        new = [s for s in self.registry if s.name not in recorded]
         if new:
-            recorded.update({s.name: {n: fingerprints[n] for n in s.inputs} for s in new})
+            recorded.update({s.name: {n: fingerprints[n] for n in s.fingerprints} for s in new})
             self._open_group().attrs.update({"stages": recorded})
 
     def check_compatible(self, fingerprints: dict) -> list[str]:
-        """Stages the new fingerprints invalidate: the first changed stage and all later ones."""
-        changed = self.changed_inputs(fingerprints)
-        for i, name in enumerate(STAGE_NAMES):
-            if name in changed:
-                return list(STAGE_NAMES[i:])
-        return []
+        """Stages the new fingerprints invalidate, in run order: each changed stage and every
+        stage downstream of it."""
+        invalid = {n for changed in self.changed_inputs(fingerprints)
+                   for n in self.registry.downstream(changed)}
+        return [n for n in self.registry.names if n in invalid]
 
     def _incompatibility_message(self, fingerprints: dict, invalid: list[str]) -> str:
         changes = "; ".join(f"{stage}: {', '.join(names)} changed"
                             for stage, names in self.changed_inputs(fingerprints).items())
         return (f"run store {self.path} was made with other inputs ({changes}); the results of "
                 f"{', '.join(invalid)} would be stale. Rerun with --restart-from {invalid[0]} "
-                f"(redoes {invalid[0]} and later stages) or use a new output folder")
+                f"(redoes {invalid[0]} and the stages downstream of it) or use a new output "
+                "folder")
 
     def restart_from(self, stage: str, fingerprints: dict | None = None,
                      config: dict | None = None) -> None:
-        """Clear the done markers and failure records of ``stage`` and every later stage (driver only).
+        """Clear the done markers and failure records of ``stage`` and every stage downstream
+        of it (driver only).
 
         With ``fingerprints``, record them for those stages; it is an error when they also
-        invalidate an earlier stage. Markers are cleared before the fingerprints are recorded,
-        so an interrupted restart is refused again on the next run instead of trusting stale
-        markers. The data arrays are left as they are: their views are rewritten when redone.
+        invalidate a stage that is not downstream of ``stage``. Markers are cleared before the
+        fingerprints are recorded, so an interrupted restart is refused again on the next run
+        instead of trusting stale markers. The data arrays are left as they are: their views
+        are rewritten when redone.
         """
-        start = STAGE_NAMES.index(_stage(stage).name)
+        cleared = self.registry.downstream(stage)
         if fingerprints is not None:
-            fingerprints = _check_fingerprints(fingerprints)
-            invalid = self.check_compatible(fingerprints)
-            if invalid and STAGE_NAMES.index(invalid[0]) < start:
+            fingerprints = _check_fingerprints(fingerprints, self.registry)
+            kept = [n for n in self.check_compatible(fingerprints) if n not in cleared]
+            if kept:
                 raise IncompatibleStoreError(
-                    self._incompatibility_message(fingerprints, invalid)
-                    + f" (--restart-from {stage} would keep stale {invalid[0]} results)")
-        for name in STAGE_NAMES[start:]:
-            for kind in ("done", "failures"):
-                remove_folder(self.path / kind / name)  # the stage is cleared all at once
+                    self._incompatibility_message(fingerprints, self.check_compatible(fingerprints))
+                    + f" (--restart-from {stage} would keep stale {kept[0]} results)")
+        self.clear(cleared)
         group = self._open_group()
         if fingerprints is not None:
             stages = self.recorded_fingerprints()
-            for spec in STAGES[start:]:
-                stages[spec.name] = {n: fingerprints[n] for n in spec.inputs}
+            for spec in self.registry:
+                if spec.name in cleared:
+                    stages[spec.name] = {n: fingerprints[n] for n in spec.fingerprints}
             group.attrs.update({"stages": stages})
         if config is not None:
             group.attrs.update({"config": _json_ready(config, "run store config")})
 
+    def clear(self, stages) -> None:
+        """Drop every done marker and failure record of ``stages`` (driver only); each stage
+        is cleared all at once."""
+        for name in stages:
+            self._stage(name)
+            for kind in ("done", "failures"):
+                remove_folder(self.path / kind / name)
+
     # --- keys and markers -------------------------------------------------------------------
     def _key_file(self, stage: str, key) -> str:
-        spec = _stage(stage)
+        spec = self._stage(stage)
         if spec.keyed_by == "view":
             if isinstance(key, (bool, np.bool_)) or not isinstance(key, (int, np.integer)):
                 raise TypeError(f"stage {stage}: keys are view indices (int), got {key!r}")
@@ -359,7 +325,7 @@ class RunStore:
         return key
 
     def _parse_key(self, stage: str, name: str):
-        return int(name) if _stage(stage).keyed_by == "view" else name
+        return int(name) if self._stage(stage).keyed_by == "view" else name
 
     def _marker(self, kind: str, stage: str, key) -> Path:
         return self.path / kind / stage / f"{self._key_file(stage, key)}.json"
@@ -373,7 +339,7 @@ class RunStore:
         marker = self._marker("done", stage, key)
         if not marker.exists():
             return False
-        if verify and _stage(stage).keyed_by == "view" and self.damaged_arrays(stage, key):
+        if verify and self._stage(stage).keyed_by == "view" and self.damaged_arrays(stage, key):
             marker.unlink(missing_ok=True)
             return False
         return True
@@ -414,7 +380,7 @@ class RunStore:
             "host": socket.gethostname(), "pid": os.getpid()})
 
     def _listed(self, kind: str, stage: str) -> list:
-        folder = self.path / kind / _stage(stage).name
+        folder = self.path / kind / self._stage(stage).name
         if not folder.is_dir():
             return []
         names = [e.name[:-5] for e in os.scandir(folder)
@@ -427,7 +393,7 @@ class RunStore:
 
     def done_mask(self, stage: str) -> np.ndarray:
         """(V,) bool: which views a view stage has marked done."""
-        if _stage(stage).keyed_by != "view":
+        if self._stage(stage).keyed_by != "view":
             raise ValueError(f"done_mask: stage {stage} is not keyed by view")
         mask = np.zeros(self.shape[0], dtype=bool)
         mask[np.asarray(self.done_keys(stage), dtype=np.int64)] = True
@@ -438,12 +404,12 @@ class RunStore:
         num_views = self.shape[0]
         return [(s.name, len(self.done_keys(s.name)), len(self._listed("failures", s.name)),
                  num_views if s.keyed_by == "view" else 1 if s.keyed_by == "run" else None)
-                for s in STAGES]
+                for s in self.registry]
 
     def failures(self, stage: str | None = None) -> list[FailureRecord]:
         """Failure records of one stage, or of all stages in pipeline order."""
         out = []
-        for name in STAGE_NAMES if stage is None else (stage,):
+        for name in self.registry.names if stage is None else (stage,):
             for key in self._listed("failures", name):
                 path = self._marker("failures", name, key)
                 try:
@@ -466,8 +432,8 @@ class RunStore:
         per-view shape ((H, W), (4,) or ()) and castable to the stored dtype ('same_kind').
         Rewriting a done view first removes its marker, so an interrupted rewrite is redone.
         """
-        specs = {a.name: a for a in _stage_arrays(stage)}
-        if _stage(stage).keyed_by != "view":
+        specs = {a.name: a for a in self._stage_arrays(stage)}
+        if self._stage(stage).keyed_by != "view":
             raise ValueError(f"write_view: stage {stage} stores no per-view arrays; use mark_done")
         if set(arrays) != set(specs):
             raise ValueError(f"write_view({stage}): expected arrays {sorted(specs)}, "
@@ -494,8 +460,9 @@ class RunStore:
 
     def read(self, name: str, view: int) -> np.ndarray:
         """One view of array ``name``; CorruptChunkError when its chunk is missing or damaged."""
-        if name not in {a.name for a in ARRAYS}:
-            raise ValueError(f"unknown array {name!r}; arrays are {[a.name for a in ARRAYS]}")
+        if name not in {a.name for a in self.registry.arrays}:
+            raise ValueError(f"unknown array {name!r}; arrays are "
+                             f"{[a.name for a in self.registry.arrays]}")
         if not 0 <= view < self.shape[0]:
             raise IndexError(f"read({name}): view {view} out of range 0..{self.shape[0] - 1}")
         path = self._chunk_path(name, view)
@@ -510,12 +477,12 @@ class RunStore:
 
     def read_view(self, stage: str, view: int) -> dict[str, np.ndarray]:
         """All arrays a view stage wrote for ``view``, by name."""
-        return {a.name: self.read(a.name, view) for a in _stage_arrays(stage)}
+        return {a.name: self.read(a.name, view) for a in self._stage_arrays(stage)}
 
     def damaged_arrays(self, stage: str, view: int) -> list[str]:
         """Names of the stage's arrays whose chunk for ``view`` is missing or corrupt."""
         damaged = []
-        for spec in _stage_arrays(stage):
+        for spec in self._stage_arrays(stage):
             try:
                 self.read(spec.name, view)
             except CorruptChunkError:

@@ -42,6 +42,7 @@ def _run_scene(out: Path):
     from pipeline.fingerprint import scene_fingerprint
     from pipeline.readers import detect_layout, read_scene
     from pipeline.run_folder import RUN_STATE_FILE, WORK_DIR, read_run_state
+    from pipeline.stages.registry import REGISTRY
     from pipeline.store import RunStore
 
     state_path = out / RUN_STATE_FILE
@@ -52,7 +53,7 @@ def _run_scene(out: Path):
     if not isinstance(state, dict) or not isinstance(state.get("scene"), str):
         raise ValueError(f"{state_path}: no 'scene' field; expected the scene folder the run read")
     try:
-        store = RunStore.open(out)
+        store = RunStore.open(out, REGISTRY)
     except FileNotFoundError as exc:
         raise ValueError(f"{out / 'store.zarr'}: no run store; expected the run's depth maps "
                          "(d2hc run SCENE OUT writes them)") from exc

@@ -11,8 +11,9 @@ import argparse
 
 def run(args: argparse.Namespace) -> int:
     from pipeline.report import write_report
+    from pipeline.stages.registry import REGISTRY
 
-    write_report(args.out)   # logs what it wrote; NoRunError (a FileNotFoundError): exit 2
+    write_report(args.out, REGISTRY)   # logs what it wrote; NoRunError (a FileNotFoundError): exit 2
     return 0
 
 

@@ -18,7 +18,7 @@ import sys
 
 from pipeline.runner.driver import EXIT_INCOMPLETE, RunSummary, run_pipeline
 from pipeline.runner.execute import Terminated
-from pipeline.store import STAGE_NAMES
+from pipeline.stages.registry import REGISTRY
 
 log = logging.getLogger("d2hc.run")
 
@@ -157,8 +157,9 @@ def register(subparsers) -> None:
                              "'synchronous' runs every task in this process")
     parser.add_argument("--adapt", type=parse_adapt, metavar="MIN:MAX",
                         help="let the LocalCluster scale between MIN and MAX workers")
-    parser.add_argument("--restart-from", choices=STAGE_NAMES, metavar="STAGE",
-                        help=f"redo STAGE and every later one ({', '.join(STAGE_NAMES)}); needed "
+    parser.add_argument("--restart-from", choices=REGISTRY.names, metavar="STAGE",
+                        help=f"redo STAGE and every stage downstream of it "
+                             f"({', '.join(REGISTRY.names)}); needed "
                              "when the config or scene changed in a way that invalidates them")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.set_defaults(func=run)

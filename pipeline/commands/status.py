@@ -14,8 +14,9 @@ from pipeline.runner.driver import EXIT_COMPLETE, EXIT_INCOMPLETE
 
 def run(args: argparse.Namespace) -> int:
     from pipeline.run_status import format_status, run_status
+    from pipeline.stages.registry import REGISTRY
 
-    status = run_status(args.out)
+    status = run_status(args.out, REGISTRY)
     print(format_status(status, max_failures=args.max_failures))
     complete = all(s.total is not None and s.done == s.total for s in status.stages)
     return EXIT_COMPLETE if complete else EXIT_INCOMPLETE

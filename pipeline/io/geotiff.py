@@ -42,6 +42,16 @@ from tiling.raster import RasterGrid
 
 FRAME_TAG = "D2HC_FRAME"
 """Dataset tag naming the kind of product coordinates: ``crs`` or ``local``."""
+# The tags d2hc's rasters carry beside it (written by the dsm and ortho stages, read by
+# ``pipeline.product_eval``):
+PRODUCT_TAG = "D2HC_PRODUCT"
+"""What the raster is: ``dsm`` or ``ortho``."""
+PRODUCT_FRAME_TAG = "D2HC_PRODUCT_FRAME"
+"""The ``tiling.ProductFrame`` as JSON: maps the scene's coordinates onto the raster's."""
+PERCENTILE_TAG = "D2HC_PERCENTILE"
+"""The DSM's cell statistic: the percentile of the heights of a cell's points."""
+GSD_TAG = "D2HC_GSD_M"
+"""The views' median ground sample distance (metres) the DSM's cell was made from."""
 BLOCK_SIZE = 512
 """Side of the COG's internal tiles, pixels."""
 DEFAULT_FLOAT_NODATA = -9999.0

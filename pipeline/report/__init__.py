@@ -1,7 +1,7 @@
 """The run report: ``OUT/report.html``, one static page about a run folder, with its images as
 PNG files in ``OUT/report_files/``.
 
-``write_report(OUT)`` reads the folder as it is (the run's last stage calls it, and
+``write_report(OUT, registry)`` reads the folder as it is (the run's last stage calls it, and
 ``d2hc report OUT`` at any time, also while a run is going on or after it stopped):
 
 - ``run.json`` (state, times, scheduler, per-stage wall seconds) and ``config.yaml``;
@@ -17,8 +17,10 @@ has inline CSS, no scripts and no resource outside the run folder. Writing order
 (each atomically), then the page (atomically), then PNGs of earlier reports the new page does
 not show are removed; a reader sees either the old page or the new one with its images.
 
-The report reads the folder through ``pipeline.run_folder`` and ``pipeline.run_status`` and
-imports nothing from ``pipeline.runner``, whose last stage calls it.
+The report reads the folder through ``pipeline.run_folder`` and ``pipeline.run_status``; the
+stages, their product files and keys come from the registry it is handed (the report stage
+passes the run's, ``d2hc report`` ``pipeline.stages.registry.REGISTRY``). It imports nothing
+from ``pipeline.runner`` or the stage modules, one of which calls it.
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ from pipeline.report.sections import SECTIONS, Images, RunFolder, header, page_t
 from pipeline.run_folder import (REPORT_FILE, REPORT_FILES_DIR, RUN_STATE_FILE, TASK_LOG_FILE,
                                  read_run_state)
 from pipeline.run_status import run_status
+from pipeline.stages.spec import Registry
 from pipeline.store import RunStore
 
 log = logging.getLogger("d2hc.report")
@@ -43,8 +46,9 @@ class NoRunError(FileNotFoundError):
     """The folder holds no d2hc run (neither run.json nor store.zarr)."""
 
 
-def open_run_folder(out: str | os.PathLike) -> RunFolder:
-    """Read run.json, the store and tasks.jsonl of ``out`` once for all sections.
+def open_run_folder(out: str | os.PathLike, registry: Registry) -> RunFolder:
+    """Read run.json, the store and tasks.jsonl of ``out`` (stages: ``registry``) once for all
+    sections.
 
     ``NoRunError`` when ``out`` is not a folder or holds neither ``run.json`` nor a store.
     """
@@ -58,7 +62,7 @@ def open_run_folder(out: str | os.PathLike) -> RunFolder:
         state_error = str(exc)
     has_state = state is not None or state_error is not None
     try:
-        store = RunStore.open(out)
+        store = RunStore.open(out, registry)
     except FileNotFoundError:
         store = None
     if store is None and not has_state:
@@ -66,7 +70,7 @@ def open_run_folder(out: str | os.PathLike) -> RunFolder:
     status, status_error = None, None
     if store is not None and state_error is None:
         try:
-            status = run_status(out)
+            status = run_status(out, registry)
         except ValueError as exc:   # an unreadable tile plan, say: the rest can still be shown
             status_error = str(exc)
     loaded = read_task_records(out / TASK_LOG_FILE)
@@ -75,17 +79,19 @@ def open_run_folder(out: str | os.PathLike) -> RunFolder:
         records, bad = loaded
         since = (state or {}).get("started_unix")
         tasks, earlier = latest_run(records, None if since is None else float(since))
-    return RunFolder(out=out, state=state, state_error=state_error, store=store, status=status,
+    return RunFolder(out=out, registry=registry, state=state, state_error=state_error,
+                     store=store, status=status,
                      status_error=status_error, tasks=tasks, earlier_runs=earlier,
                      bad_task_lines=bad)
 
 
-def write_report(out: str | os.PathLike) -> Path:
-    """Write ``OUT/report.html`` and its images; returns the page's path.
+def write_report(out: str | os.PathLike, registry: Registry) -> Path:
+    """Write ``OUT/report.html`` and its images for a run of ``registry``'s stages; returns
+    the page's path.
 
     ``NoRunError`` (a FileNotFoundError) when ``out`` holds no run.
     """
-    run = open_run_folder(out)
+    run = open_run_folder(out, registry)
     images = Images(run.out / REPORT_FILES_DIR)
     sections = [(anchor, title, _build(title, build, run, images))
                 for anchor, title, build in SECTIONS]

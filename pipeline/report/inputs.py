@@ -15,8 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.run_folder import (COVERAGE_FILE, DSM_FILE, DSM_PREVIEW, EVAL_FILE, ORTHO_FILE,
-                                 ORTHO_PREVIEW)
+from pipeline.run_folder import EVAL_FILE
 
 MAX_FILTER_VIEWS = 1000
 """At most this many views (evenly spaced) are read for the filter's kept share."""
@@ -281,31 +280,27 @@ class Product:
     num_points: int | None = None
 
 
-def products(out: Path, config: dict, merge_record: dict | None) -> list[Product]:
-    """The products the run's config asks for (``config``: the resolved config as a dict, as
-    in ``RunStore.config``; {} = the defaults), in a fixed order, absent ones with
-    ``size_bytes`` None; then ``eval.json`` when present. The merged clouds are named after
-    ``merge.file_name`` (LAS / LAZ take its stem) and share the merge record's point count."""
-    from configs.loader import build_dataclass
-    from pipeline.config import MergeSection
-
-    merge = build_dataclass(MergeSection, config.get("merge") or {}, where="merge")
-    points = (merge_record or {}).get("num_points")
-    points = None if points is None else int(points)
-    entries = [(path.name, f"point cloud ({fmt.upper()})", points)
-               for fmt, path in merge.paths(out).items()]
-    if (config.get("dsm") or {}).get("enabled", True):
-        entries += [(DSM_FILE, "digital surface model (GeoTIFF)", None),
-                    (DSM_PREVIEW, "DSM hillshade preview (PNG)", None)]
-        if (config.get("ortho") or {}).get("enabled", True):
-            entries += [(ORTHO_FILE, "orthophoto (GeoTIFF)", None),
-                        (ORTHO_PREVIEW, "orthophoto preview (PNG)", None),
-                        (COVERAGE_FILE, "views per orthophoto cell (NumPy)", None)]
+def products(out: Path, config: dict, registry, store=None) -> list[Product]:
+    """The product and aux files (``pipeline.stages.spec.Output``) the stages of ``registry``
+    write for the run's config (``config``: the resolved config as a dict, as in
+    ``RunStore.config``; {} = the defaults), in run order, absent ones with ``size_bytes``
+    None, but not the report's own; then ``eval.json`` when present. Counted outputs (the
+    merged clouds) carry the point count of their stage's done marker in ``store``."""
     out_list = []
-    for name, what, count in entries:
-        path = out / name
-        size = path.stat().st_size if path.is_file() else None
-        out_list.append(Product(name, what, size, count if size is not None else None))
+    for stage in registry:
+        if stage.reads_outcome:      # the report itself
+            continue
+        record = None
+        for output in stage.outputs(out, config):
+            if output.role not in ("product", "aux"):
+                continue
+            size = output.path.stat().st_size if output.path.is_file() else None
+            count = None
+            if output.counted and size is not None and store is not None:
+                record = record or store.done_record(stage.name, "run") or {}
+                count = None if record.get("num_points") is None else int(record["num_points"])
+            out_list.append(Product(output.path.relative_to(out).as_posix(), output.what, size,
+                                    count))
     if (out / EVAL_FILE).is_file():
         out_list.append(Product(EVAL_FILE, "quality evaluation (d2hc eval)",
                                 (out / EVAL_FILE).stat().st_size))

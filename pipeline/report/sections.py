@@ -41,9 +41,11 @@ MAX_TIEPOINT_VIEWS = 200
 class RunFolder:
     """What the report reads once: the folder, run.json (or why not), the store (None when there
     is none), its status (``pipeline.run_status.RunStatus``, or why not), and the task
-    records of the folder's latest run (None: no tasks.jsonl)."""
+    records of the folder's latest run (None: no tasks.jsonl). ``registry``: the run's stages
+    (``pipeline.stages.spec.Registry``)."""
 
     out: Path
+    registry: object
     state: dict | None
     state_error: str | None
     store: object | None
@@ -122,14 +124,10 @@ def _config(out: Path) -> Markup:
 
 
 # --- products and images ------------------------------------------------------------------------
-def _merge_record(run: RunFolder) -> dict | None:
-    return run.store.done_record("merge", "run") if run.store is not None else None
-
-
 def products_section(run: RunFolder, images: Images) -> Markup:
     """Product files present with sizes and point counts; the absent ones named in a line."""
     config = run.store.config if run.store is not None else {}
-    items = products(run.out, config, _merge_record(run))
+    items = products(run.out, config, run.registry, run.store)
     present = [p for p in items if p.size_bytes is not None]
     absent = [p.name for p in items if p.size_bytes is None]
     body = Markup()

@@ -1,23 +1,22 @@
-"""The driver of ``d2hc run``: prepare the run folder, plan each phase, execute it, summarise.
+"""The driver of ``d2hc run``: prepare the run folder, then one loop over the stage registry
+(``pipeline.stages.registry``), then the summary.
 
-Phases, each planned from what the store says is done, then executed (``execute``):
+When resuming, every stage's ``verify`` first drops the keys whose outputs are missing or
+damaged (view chunks are read back by tasks). Then, stage after stage in registry order, the
+stage's ``plan`` says which tasks are still to do (none when its upstream is not complete);
+they are executed (``execute``) on the cluster or in this process. Consecutive stages keyed by
+view are planned into one graph (a filter task waits only for the infer tasks of its views
+and neighbours), every other stage runs once the stages before it have.
 
-1. verify (when resuming): read back the chunks of views marked done; damaged ones are redone.
-2. infer + filter, in one graph (a filter task waits for its views' and neighbours' infer).
-3. tile: one task cuts the ground plane and assigns views to tiles (``OUT/tiles.json``).
-4. fuse: one task per tile with views; each writes ``OUT/tiles/<id>.ply``.
-5. merge: one task streams the tiles into ``OUT/merged.ply``, then ``OUT/merged.laz``.
-6. dsm: per tile, the cells of the raster in its core; then the mosaic ``OUT/dsm.tif``.
-7. ortho: the same for ``OUT/ortho.tif``, on the DSM.
-8. report: ``OUT/report.html``, whenever the run computed something.
-
-Results downstream of work redone in this run are cleared first: a filter redone means the
-tile plan (and so fuse and merge) is redone; a fuse redone means merge and the rasters are
+Invalidation is derived from the graph: before a stage computes keys in this run, the stages
+downstream of it are cleared (``Registry.stale_after``): a filter redone means the tile plan
+(and so fuse, merge and the rasters) is redone; a fuse redone means merge and the rasters are
 redone; a DSM redone means the orthophoto is redone. A view whose filter ran without some
 neighbours' depth (their infer had failed) is filtered again once those neighbours are
-retried. The driver writes ``OUT/run.json`` (state, times, the cluster's task slots; read by
-``d2hc status``), appends each finished task's report to ``OUT/tasks.jsonl``, and refuses to
-start while another live driver holds the folder.
+retried. A stage that describes the run (the report) is planned after the driver recorded
+the run's outcome. The driver writes ``OUT/run.json`` (state, times, the cluster's task slots;
+read by ``d2hc status``), appends each finished task's report to ``OUT/tasks.jsonl``, and
+refuses to start while another live driver holds the folder.
 """
 
 from __future__ import annotations
@@ -36,27 +35,24 @@ from pathlib import Path
 import numpy as np
 
 from configs.loader import to_dict
-from pipeline.config import STAGE_SECTIONS, RunConfig, config_yaml, crs_wkt, stage_config
+from pipeline.config import RunConfig, config_yaml, crs_wkt, stage_config
 from pipeline.fingerprint import config_fingerprint, file_fingerprint, scene_fingerprint
 from pipeline.disk import (RunFolderError, check_run_folder, disk_error_message, folder_bytes,
                            is_disk_error, refuse_url, run_bytes_estimate, warn_if_short_of_space)
 from pipeline.georef import check_scene_in_crs
 from pipeline.io.atomic import write_text_atomic
-from pipeline.run_folder import (CONFIG_FILE, DSM_FILE, ORTHO_FILE, ORTHO_GAINS, RASTER_DIR,
-                                 REPORT_FILE, RUN_STATE_FILE, TASK_LOG_FILE, WORK_DIR,
-                                 driver_alive, raster_products, read_run_state, read_tile_plan,
-                                 tile_keys_path, tile_path)
+from pipeline.run_folder import (CONFIG_FILE, RUN_STATE_FILE, TASK_LOG_FILE, WORK_DIR,
+                                 driver_alive, read_run_state, read_tile_plan)
 from pipeline.run_status import stage_totals
 from pipeline.runner import cluster as clusters
-from pipeline.runner import plan as planning
-from pipeline.runner import raster_stages
 from pipeline.runner.execute import (DependencyFailed, Outcome, Progress, SchedulerLost,
                                      run_in_process, run_on_dask)
-from pipeline.runner.raster_stages import GAINS_KEY, MOSAIC_KEY
-from pipeline.runner.tasks import RunContext, TaskReport
 from pipeline.scene import Scene
 from pipeline.sizing import describe_sizing, resolve_max_size
-from pipeline.store import STAGE_NAMES, FailureRecord, RunStore
+from pipeline.stages.records import PlanContext, RunContext, Task, TaskReport, run_token
+from pipeline.stages.registry import REGISTRY
+from pipeline.stages.spec import Registry, Stage
+from pipeline.store import FailureRecord, RunStore
 from pipeline.view_cost import estimate_line
 from tiling import ProductFrame, crs_ground_frame, ground_frame_from_cameras
 
@@ -177,10 +173,13 @@ def checkpoint_fingerprint(config: RunConfig) -> str:
     return f"{main}+narrow:{file_fingerprint(narrow_checkpoint_path(config.model))}"
 
 
-def fingerprints(scene: Scene, config: RunConfig, checkpoint: str) -> dict[str, str]:
-    """The run store's fingerprints (``pipeline.store.FINGERPRINT_NAMES``) of this run."""
+def fingerprints(scene: Scene, config: RunConfig, checkpoint: str,
+                 registry: Registry = REGISTRY) -> dict[str, str]:
+    """The run store's fingerprints of this run (``Registry.fingerprint_names``): the scene's,
+    the checkpoint's and each stage's config."""
     out = {"scene": scene_fingerprint(scene), "checkpoint": checkpoint}
-    out.update({name: config_fingerprint(stage_config(config, name)) for name in STAGE_SECTIONS})
+    out.update({stage.config_fingerprint: config_fingerprint(stage_config(config, stage))
+                for stage in registry if stage.config_fingerprint})
     return out
 
 
@@ -195,8 +194,9 @@ class PreparedRun:
 
 
 def prepare_run(scene_path: str | os.PathLike, out: str | os.PathLike, config: RunConfig,
-                restart_from: str | None = None) -> PreparedRun:
-    """Read the scene, open (or create) the store, write ``OUT/config.yaml``.
+                restart_from: str | None = None, registry: Registry = REGISTRY) -> PreparedRun:
+    """Read the scene, open (or create) the store of ``registry``'s stages, write
+    ``OUT/config.yaml``.
 
     Raises ``IncompatibleStoreError`` when the store was made with inputs this config changes
     and ``restart_from`` does not cover them, and ValueError when another driver is running.
@@ -215,8 +215,9 @@ def prepare_run(scene_path: str | os.PathLike, out: str | os.PathLike, config: R
     if driver_alive(state):
         raise ValueError(f"{out} is in use by another d2hc run (pid {state['pid']}, started "
                          f"{state.get('started_utc')}); wait for it or stop it first")
-    if restart_from is not None and restart_from not in STAGE_NAMES:
-        raise ValueError(f"--restart-from {restart_from!r}: stages are {', '.join(STAGE_NAMES)}")
+    if restart_from is not None and restart_from not in registry:
+        raise ValueError(f"--restart-from {restart_from!r}: stages are "
+                         f"{', '.join(registry.names)}")
     work_dir = out / WORK_DIR
     created = not out.exists()
     try:   # a scene refused here leaves no folder behind (undistorting may have made one)
@@ -236,10 +237,10 @@ def prepare_run(scene_path: str | os.PathLike, out: str | os.PathLike, config: R
     warn_if_short_of_space(out, run_bytes_estimate(len(scene), height, width) - folder_bytes(out),
                            log)
     checkpoint = checkpoint_fingerprint(config)
-    prints = fingerprints(scene, config, checkpoint)
+    prints = fingerprints(scene, config, checkpoint, registry)
     resumed = (out / "store.zarr" / "zarr.json").exists()
-    store = RunStore.create_or_open(out, len(scene), height, width, prints, to_dict(config),
-                                    restart_from=restart_from)
+    store = RunStore.create_or_open(out, registry, len(scene), height, width, prints,
+                                    to_dict(config), restart_from=restart_from)
     write_text_atomic(out / CONFIG_FILE, "# resolved config of the last d2hc run in this folder\n"
                        + config_yaml(config))
     if log.isEnabledFor(logging.INFO) and len(store.done_keys("infer")) < len(scene):
@@ -254,7 +255,7 @@ def prepare_run(scene_path: str | os.PathLike, out: str | os.PathLike, config: R
     ctx = RunContext(out=str(out), scene_path=str(scene_path), work_dir=str(work_dir),
                      scene_fingerprint=prints["scene"], checkpoint_fingerprint=checkpoint,
                      ground_frame=frame.to_dict(), product_frame=products.to_dict(),
-                     config=config)
+                     config=config, registry=registry)
     return PreparedRun(store, scene, ctx, resumed)
 
 
@@ -328,149 +329,71 @@ class _Phases:
                 store.mark_failed(stage, item, message)
 
 
-def _view_totals(store: RunStore, stages: Sequence[str]) -> dict[str, tuple[int, int]]:
-    num_views = store.shape[0]
-    return {s: (len(store.done_keys(s)), num_views) for s in stages}
-
-
 def _verify(phases: _Phases) -> None:
-    """Phase 1: chunks of done views read back; tile files and the merged cloud checked."""
-    from pipeline.io.las import read_las_point_count
-    from pipeline.io.ply_merge import read_ply_header
-
-    run = phases.run
-    store, token = run.store, planning.run_token()
-    tasks = []
-    for stage in ("infer", "filter"):
-        tasks += planning.plan_verify(run.ctx, stage, store.done_keys(stage), token)
+    """On a resume: every stage's ``verify`` drops its keys whose outputs are missing or
+    damaged; the tasks some return (reading view chunks back) run here."""
+    run = PlanContext(phases.run.store, phases.run.scene, phases.run.ctx, token=run_token())
+    tasks = [t for stage in phases.run.ctx.registry for t in stage.verify(run)]
     outcomes = phases.execute(tasks, {})
     damaged = sorted({v for o in outcomes if o.report for v in o.report.failed})
     if damaged:
         log.warning("%d views had missing or corrupt chunks and are redone: %s", len(damaged),
                     damaged[:20])
-    def counts_match(path: Path, stage: str, key: str) -> bool:  # the count its marker holds
-        try:
-            count = (read_ply_header(path).count if path.suffix == ".ply"
-                     else read_las_point_count(path))
-        except (OSError, ValueError):
-            return False
-        return count == (store.done_record(stage, key) or {}).get("num_points")
-
-    def keys_match(tile_id: str) -> bool:                      # one merge key per point
-        try:
-            keys = np.load(tile_keys_path(run.ctx.out, tile_id), mmap_mode="r")
-        except (OSError, ValueError):
-            return False
-        return keys.shape == ((store.done_record("fuse", tile_id) or {}).get("num_points"),)
-
-    for tile_id in store.done_keys("fuse"):
-        if not (counts_match(tile_path(run.ctx.out, tile_id), "fuse", tile_id)
-                and keys_match(tile_id)):
-            log.warning("tile %s: its PLY or merge keys are missing or damaged; it is fused again",
-                        tile_id)
-            store.forget("fuse", tile_id)
-    merge = run.ctx.config.merge
-    if store.is_done("merge", "run"):
-        for path in (merge.path(run.ctx.out, fmt) for fmt in merge.formats):
-            if not counts_match(path, "merge", "run"):
-                log.warning("%s is missing or damaged; it is merged again", path)
-                store.restart_from("merge")
-                break
-    if store.is_done("ortho", GAINS_KEY) and not (Path(run.ctx.out) / RASTER_DIR
-                                                  / ORTHO_GAINS).is_file():
-        log.warning("the orthophoto's exposure gains are missing; the orthophoto is made again")
-        store.restart_from("ortho")
-    for stage in ("dsm", "ortho"):
-        products = raster_products(run.ctx.out, stage)
-        if store.is_done(stage, MOSAIC_KEY) and not all(p.is_file() for p in products):
-            log.warning("the %s products %s are missing; they are made again", stage,
-                        ", ".join(p.name for p in products))
-            store.forget(stage, MOSAIC_KEY)
 
 
-def _view_phase(phases: _Phases) -> None:
-    """Phase 2: infer and filter whatever is not done."""
-    run = phases.run
-    store, num_views = run.store, len(run.scene)
-    infer_done = set(store.done_keys("infer"))
-    filter_done = set(store.done_keys("filter"))
-    incomplete = {v for v in filter_done
-                  if (store.done_record("filter", v) or {}).get("missing_neighbors")}
-    for v in sorted(incomplete):  # filtered without some neighbours: their infer is retried now
-        store.forget("filter", v)
-    pending_infer = sorted(set(range(num_views)) - infer_done)
-    pending_filter = sorted(set(range(num_views)) - (filter_done - incomplete))
-    if pending_filter and store.done_keys("tile"):
-        log.info("%d views are filtered anew: the tile plan, tiles and merged cloud will be redone",
-                 len(pending_filter))
-        store.restart_from("tile")
-    tasks = planning.plan_view_stages(run.ctx, run.scene, pending_infer, pending_filter,
-                                      planning.run_token())
-    phases.execute(tasks, _view_totals(store, ("infer", "filter")))
+def _graphs(registry: Registry) -> list[list[Stage]]:
+    """The stages in run order, in groups planned into one graph: consecutive stages keyed by
+    view (their keys are known before any of them runs); every other stage alone."""
+    groups: list[list[Stage]] = []
+    for stage in registry:
+        if groups and stage.keyed_by == "view" and groups[-1][-1].keyed_by == "view":
+            groups[-1].append(stage)
+        else:
+            groups.append([stage])
+    return groups
 
 
-def _tile_phases(phases: _Phases) -> None:
-    """Phases 3 to 5: tile, fuse, merge."""
-    run = phases.run
-    store, ctx = run.store, run.ctx
-    plan = read_tile_plan(ctx.out)
-    if store.is_done("tile", "run") and (plan is None
-                                         or list(plan.views) != store.done_keys("filter")):
-        log.info("the tile plan does not match the filtered views: tiling again")
-        store.restart_from("tile")
-    if not store.is_done("tile", "run"):
-        store.restart_from("tile")  # tiles and merged cloud of an older plan are stale
-        phases.execute(planning.plan_tile(ctx, planning.run_token()), {"tile": (0, 1)})
-        plan = read_tile_plan(ctx.out)
-    if not store.is_done("tile", "run") or plan is None:
-        return
-    done = set(store.done_keys("fuse"))
-    pending = [t for t in plan.tiles if t.id not in done]
-    if pending:
-        if store.is_done("merge", "run"):
-            store.restart_from("merge")
-        phases.execute(planning.plan_fuse(ctx, plan, pending, planning.run_token()),
-                       {"fuse": (len(plan.tiles) - len(pending), len(plan.tiles))})
-    if all(store.is_done("fuse", t.id) for t in plan.tiles) and not store.is_done("merge", "run"):
-        phases.execute(planning.plan_merge(ctx, plan, planning.run_token()), {"merge": (0, 1)})
+def _run_stages(phases: _Phases, record_outcome) -> None:
+    """The stages of the run's registry, in order: plan, clear what is downstream of a stage
+    that computes, execute. ``record_outcome()`` is called before a stage that reads it."""
+    prepared = phases.run
+    registry, store = prepared.ctx.registry, prepared.store
+    num_views = len(prepared.scene)
+    for group in _graphs(registry):
+        if any(stage.reads_outcome for stage in group):
+            record_outcome()
+        run = PlanContext(store, prepared.scene, prepared.ctx, token=run_token(),
+                          computed_anything=phases.computed_anything)
+        tasks: list[Task] = []
+        for stage in group:
+            run.batch = tasks
+            planned = stage.plan(run)
+            if planned:
+                _clear_downstream(store, registry, stage, planned, {s.name for s in group})
+            tasks = tasks + planned
+        if not tasks:
+            continue
+        tile_plan = run.tile_plan
+        totals = {}
+        for stage in group:
+            keys = sum(len(t.items) for t in tasks if t.stage == stage.name)
+            total = stage.total(num_views, tile_plan, store.config)
+            if keys:
+                totals[stage.name] = (0, keys) if total is None else (total - keys, total)
+        phases.execute(tasks, totals)
 
 
-def _raster_phases(phases: _Phases) -> None:
-    """Phases 6 and 7: dsm and ortho, each its tiles then its mosaic. A DSM redone means the
-    orthophoto (which lies on it) is redone."""
-    run = phases.run
-    store, ctx = run.store, run.ctx
-    plan = read_tile_plan(ctx.out)
-    if not store.is_done("merge", "run") or plan is None or plan.raster is None:
-        return
-    for stage in ("dsm", "ortho") if ctx.config.ortho.enabled else ("dsm",):
-        done = set(store.done_keys(stage))
-        pending = [t for t in plan.tiles if t.id not in done]
-        gains = stage == "ortho" and GAINS_KEY not in done
-        if gains:                       # every tile divides out the gains
-            store.restart_from("ortho")
-            pending = list(plan.tiles)
-        if pending or MOSAIC_KEY not in done:
-            store.forget(stage, MOSAIC_KEY)
-            if stage == "dsm":
-                store.restart_from("ortho")
-            views_of = (raster_stages.ortho_view_sets(ctx, store, run.scene, plan)
-                        if stage == "ortho" else None)
-            total = stage_totals(len(run.scene), plan, store.config)[stage]
-            phases.execute(planning.plan_rasters(ctx, stage, plan, pending, gains,
-                                                 planning.run_token(), views_of),
-                           {stage: (total - len(pending) - 1 - gains, total)})
-        if not store.is_done(stage, MOSAIC_KEY):
-            return
-
-
-def _report_phase(phases: _Phases) -> None:
-    """Phase 8: ``OUT/report.html``, again whenever this run computed something."""
-    store = phases.run.store
-    if phases.computed_anything or not store.is_done("report", "run"):
-        store.forget("report", "run")
-        phases.execute(planning.plan_report(phases.run.ctx, planning.run_token()),
-                       {"report": (0, 1)})
+def _clear_downstream(store: RunStore, registry: Registry, stage: Stage, planned: list[Task],
+                      group: set[str]) -> None:
+    """Before ``stage`` computes the keys of ``planned``: clear the stages downstream of it
+    (``Registry.stale_after``), less those planned in the same graph."""
+    stale = [name for name in registry.stale_after(stage.name) if name not in group]
+    done = [name for name in stale if store.done_keys(name)]
+    if done:
+        keys = sum(len(t.items) for t in planned)
+        log.info("%d %s keys are computed anew: %s will be redone", keys, stage.name,
+                 ", ".join(done))
+    store.clear(stale)
 
 
 @contextlib.contextmanager
@@ -490,7 +413,7 @@ def summarize(run: PreparedRun, phases: _Phases | None, elapsed_s: float,
     store, ctx = run.store, run.ctx
     plan = read_tile_plan(ctx.out) if store.is_done("tile", "run") else None
     num_views, height, width = store.shape
-    totals = stage_totals(num_views, plan, store.config)
+    totals = stage_totals(ctx.registry, num_views, plan, store.config)
     stats = phases.stats if phases else {}
     stages = []
     for stage, done, failed, _ in store.summary():
@@ -501,8 +424,7 @@ def summarize(run: PreparedRun, phases: _Phases | None, elapsed_s: float,
     merge_record = store.done_record("merge", "run") if store.is_done("merge", "run") else None
     merge = ctx.config.merge
     merged = merge.path(ctx.out, merge.formats[0]) if merge_record else None
-    products = [merge.path(ctx.out, f) for f in merge.formats]
-    products += [Path(ctx.out) / name for name in (DSM_FILE, ORTHO_FILE, REPORT_FILE)]
+    products = [o.path for o in ctx.registry.outputs(ctx.out, to_dict(ctx.config))]
     return RunSummary(out=Path(ctx.out), scene=Path(ctx.scene_path), num_views=num_views,
                       height=height, width=width, stages=tuple(stages),
                       num_tiles=0 if plan is None else len(plan.tiles),
@@ -514,8 +436,9 @@ def summarize(run: PreparedRun, phases: _Phases | None, elapsed_s: float,
 
 
 def run_pipeline(scene_path: str | os.PathLike, out: str | os.PathLike, config: RunConfig,
-                 restart_from: str | None = None, client=None, progress: bool = False) -> RunSummary:
-    """Run (or continue) the whole pipeline on ``scene_path`` into the folder ``out``.
+                 restart_from: str | None = None, client=None, progress: bool = False,
+                 registry: Registry = REGISTRY) -> RunSummary:
+    """Run (or continue) the stages of ``registry`` on ``scene_path`` into the folder ``out``.
 
     ``client``: an existing ``distributed.Client`` to use; None = what ``config.cluster`` says
     (a LocalCluster, a scheduler address, or ``synchronous``). Per-key failures are recorded
@@ -524,22 +447,22 @@ def run_pipeline(scene_path: str | os.PathLike, out: str | os.PathLike, config: 
     clock, started = time.perf_counter(), time.time()
     try:
         return _run_pipeline(scene_path, out, config, restart_from, client, progress, clock,
-                             started)
+                             started, registry)
     except OSError as exc:
         if not is_disk_error(exc):
             raise
         needed = None
         try:
-            shape = RunStore.open(out).shape
+            shape = RunStore.open(out, registry).shape
             needed = run_bytes_estimate(*shape)
         except (OSError, ValueError):
             pass
         raise RunFolderError(disk_error_message(exc, Path(out).resolve(), needed)) from exc
 
 
-def _run_pipeline(scene_path, out, config, restart_from, client, progress, clock, started
-                  ) -> RunSummary:
-    run = prepare_run(scene_path, out, config, restart_from)
+def _run_pipeline(scene_path, out, config, restart_from, client, progress, clock, started,
+                  registry) -> RunSummary:
+    run = prepare_run(scene_path, out, config, restart_from, registry)
     out = Path(run.ctx.out)
     state = {"state": "running", "pid": os.getpid(), "host": socket.gethostname(),
              "scene": run.ctx.scene_path, "started_unix": started,
@@ -559,17 +482,17 @@ def _run_pipeline(scene_path, out, config, restart_from, client, progress, clock
             phases = _Phases(run, active, progress)
             if run.resumed and config.cluster.verify_on_resume:
                 _verify(phases)
-            _view_phase(phases)
-            _tile_phases(phases)
-            _raster_phases(phases)
-            # the report describes the finished run: its outcome is recorded before the page
-            # is written (and again after, should the report itself fail)
-            _record_outcome(state, summarize(run, phases, time.perf_counter() - clock,
-                                             scheduler), before_report=True)
-            _write_run_state(out, state)
-            _report_phase(phases)
+
+            def record_outcome():
+                # the report describes the finished run: its outcome is recorded before the
+                # page is written (and again after, should the report itself fail)
+                _record_outcome(state, summarize(run, phases, time.perf_counter() - clock,
+                                                 scheduler), True, registry)
+                _write_run_state(out, state)
+
+            _run_stages(phases, record_outcome)
         summary = summarize(run, phases, time.perf_counter() - clock, scheduler)
-        _record_outcome(state, summary, before_report=False)
+        _record_outcome(state, summary, False, registry)
         return summary
     except BaseException as exc:
         stopped = isinstance(exc, (KeyboardInterrupt, SchedulerLost))   # resumable, not a fault
@@ -580,11 +503,13 @@ def _run_pipeline(scene_path, out, config, restart_from, client, progress, clock
         _write_run_state(out, state)
 
 
-def _record_outcome(state: dict, summary: RunSummary, before_report: bool) -> None:
+def _record_outcome(state: dict, summary: RunSummary, before_report: bool,
+                    registry: Registry = REGISTRY) -> None:
     """``state`` (``OUT/run.json``) says how the run ended: complete when every stage is done
-    (before the report: every stage but the report, which is being written), else
+    (before the report: every stage but those that read the outcome, being written), else
     incomplete."""
-    stages = [s for s in summary.stages if not (before_report and s.stage == "report")]
+    readers = {s.name for s in registry if s.reads_outcome}
+    stages = [s for s in summary.stages if not (before_report and s.stage in readers)]
     complete = all(s.total is not None and s.done == s.total for s in stages)
     state.update({"state": "complete" if complete else "incomplete",
                   "finished_unix": time.time(),

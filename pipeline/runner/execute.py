@@ -1,6 +1,6 @@
 """Executing a task list: in this process one task after another, or on a Dask cluster.
 
-Both executors take tasks in dependency order (``pipeline.runner.plan``) and return one
+Both executors take tasks in dependency order (each stage's ``plan``, ``pipeline.stages``) and return one
 ``Outcome`` per task: its ``TaskReport`` or the error that stopped it. A task whose dependency
 failed is not run (in-process) or fails with that dependency's error (Dask); either way its
 outcome carries an error, and the driver records it against the task's keys. Progress is shown
@@ -14,7 +14,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from pipeline.runner.tasks import Task, TaskReport
+from pipeline.stages.records import Task, TaskReport
 
 log = logging.getLogger(__name__)
 

@@ -13,6 +13,7 @@ from pipeline.image_io import read_depth_gt
 from pipeline.runner.driver import (checkpoint_fingerprint, fingerprints, resolved_config,
                                     scene_size)
 from pipeline.scene import Scene
+from pipeline.stages.registry import REGISTRY
 from pipeline.store import RunStore
 
 
@@ -27,7 +28,7 @@ def seed_true_depth(scene: Scene, out: str | os.PathLike, config: RunConfig) -> 
         raise ValueError(f"scene {scene.root}: view {missing[0]} has no ground-truth depth map "
                          f"({len(missing)} views lack one)")
     config = resolved_config(config, scene)     # as run_pipeline will fingerprint it
-    store = RunStore.create_or_open(out, len(scene), height, width,
+    store = RunStore.create_or_open(out, REGISTRY, len(scene), height, width,
                                     fingerprints(scene, config, checkpoint_fingerprint(config)),
                                     to_dict(config))
     for i, view in enumerate(scene.views):

@@ -1,13 +1,19 @@
 """The records planning and execution pass around: ``RunContext`` (what a task needs to find its
-inputs), ``Task`` (one unit of work) and ``TaskReport`` (what a task did). A module of its own,
-so that the planner and the stage functions both import it and not each other."""
+inputs), ``Task`` (one unit of work), ``TaskReport`` (what a task did) and ``PlanContext``
+(what a stage's ``plan`` and ``verify`` see, driver side). A module of its own, so that the
+stage modules and the driver both import it and not each other.
+"""
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import uuid
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 from pipeline.config import RunConfig
+from pipeline.run_folder import TilePlan, read_tile_plan
+from pipeline.stages.spec import Registry
+from pipeline.store import RunStore
 from tiling.product_frame import ProductFrame
 
 
@@ -20,7 +26,7 @@ class RunContext:
     scene, and key their model cache on the weights); ``ground_frame`` the
     ``tiling.GroundFrame`` as a dict; ``product_frame`` the ``tiling.ProductFrame`` of the
     products (CRS or local, and the scene's world offset) as a dict; ``config`` the resolved
-    run config.
+    run config; ``registry`` the run's stages.
     """
 
     out: str
@@ -31,11 +37,16 @@ class RunContext:
     ground_frame: dict
     product_frame: dict
     config: RunConfig
+    registry: Registry
 
     @property
     def products(self) -> ProductFrame:
         """``product_frame`` as the ``tiling.ProductFrame`` it describes."""
         return ProductFrame.from_dict(self.product_frame)
+
+    def store(self) -> RunStore:
+        """The run's store (a cheap handle; each task opens its own)."""
+        return RunStore(self.out, self.registry)
 
 
 @dataclass(frozen=True)
@@ -75,3 +86,41 @@ class Task:
     resources: dict | None = field(default=None, compare=False)
     priority: int = 0
     """Among tasks ready to run, higher first (Dask's ``priority``)."""
+
+
+@dataclass(eq=False)
+class PlanContext:
+    """What a stage's ``plan`` and ``verify`` hooks see (driver side): the run's store, scene
+    and task context, a fresh task-key ``token`` per graph, whether a stage has computed a key
+    in this run so far (``computed_anything``, read by the report), and the tasks planned
+    before it into the same graph (``batch``: a filter task waits for its views' infer)."""
+
+    store: RunStore
+    scene: object
+    ctx: RunContext
+    token: str = ""
+    computed_anything: bool = False
+    batch: list = field(default_factory=list)
+
+    @property
+    def tile_plan(self) -> TilePlan | None:
+        """The tile plan (``OUT/tiles.json``) when the tile stage is done, else None."""
+        return read_tile_plan(self.ctx.out) if self.store.is_done("tile", "run") else None
+
+
+def run_token() -> str:
+    """A short random suffix that keeps this run's task keys apart from other runs' on a
+    shared scheduler."""
+    return uuid.uuid4().hex[:8]
+
+
+def task_key(stage: str, first, token: str) -> str:
+    """The Dask key of a task of ``stage`` whose first item is ``first``."""
+    label = f"{first:06d}" if isinstance(first, int) else str(first)
+    return f"{stage}-{label}-{token}"
+
+
+def batches(items: Sequence, size: int) -> list[tuple]:
+    """``items`` sorted, in consecutive groups of ``size``."""
+    items = sorted(items)
+    return [tuple(items[i:i + size]) for i in range(0, len(items), size)]

@@ -1,0 +1,121 @@
+"""The merge stage: one task streams the tile PLYs into ``OUT/<merge.file_name>`` in the order
+of their merge keys (view, then pixel: the same bytes however the scene was cut into tiles),
+then the LAS / LAZ clouds of ``merge.formats`` from it, in the products' frame.
+
+Key: "run"; it waits for every tile of the plan to be fused. Fingerprint ``config/merge``. On
+a resume a merged cloud that is missing or holds another count than the marker is merged
+again.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+
+from fusion.tile_cloud import TileCloud
+from pipeline.disk import is_disk_error
+from pipeline.run_folder import tile_keys_path, tile_path
+from pipeline.stages.fuse import ply_cloud
+from pipeline.stages.records import PlanContext, RunContext, Task, TaskReport, task_key
+from pipeline.stages.spec import Output, Stage
+from pipeline.stages.worker import task_report
+
+log = logging.getLogger("pipeline.stages")
+
+
+def plan(run: PlanContext) -> list[Task]:
+    """The merge task once every tile of the plan is fused and the merge is not done."""
+    tile_plan, store = run.tile_plan, run.store
+    if (tile_plan is None or store.is_done("merge", "run")
+            or not all(store.is_done("fuse", t.id) for t in tile_plan.tiles)):
+        return []
+    return [Task(task_key("merge", "run", run.token), "merge", ("run",), task,
+                 (run.ctx, tuple(t.id for t in tile_plan.tiles)))]
+
+
+def task(ctx: RunContext, tile_ids: tuple[str, ...], *after) -> TaskReport:
+    """Merge the tile PLYs into ``OUT/<merge.file_name>`` (atomically) in the order of their
+    merge keys, then the LAS/LAZ clouds of ``merge.formats``; the PLY is removed when
+    ``merge.formats`` does not ask for it."""
+    from pipeline.io.las import ply_to_las
+    from pipeline.io.ply import write_ply
+    from pipeline.io.ply_merge import merge_ply_files
+
+    started, clock = time.time(), time.perf_counter()
+    store = ctx.store()
+    if store.is_done("merge", "run"):
+        return task_report("merge", "merge", started, clock, skipped=("run",))
+    merge = ctx.config.merge
+    paths = merge.paths(ctx.out)
+    try:
+        if tile_ids:
+            keys = [np.load(tile_keys_path(ctx.out, t), mmap_mode="r") for t in tile_ids]
+            total = merge_ply_files([tile_path(ctx.out, t) for t in tile_ids], paths["ply"],
+                                    comment="d2hc merged cloud", keys=keys)
+        else:  # no view kept a point
+            fuse = ctx.config.fuse
+            write_ply(paths["ply"], ply_cloud(ctx, TileCloud.empty(fuse.colors, fuse.normals)))
+            total = 0
+        products = ctx.products
+        for fmt, path in paths.items():
+            if fmt != "ply":
+                ply_to_las(paths["ply"], path, to_product=products.from_file,
+                           crs_wkt=products.crs_wkt, frame_json=products.frame_json())
+        if "ply" not in merge.formats:
+            paths["ply"].unlink()
+        for fmt in {"laz", "las"} - set(merge.formats):     # of an earlier config
+            merge.path(ctx.out, fmt).unlink(missing_ok=True)
+        store.mark_done("merge", "run", {"num_points": total, "num_tiles": len(tile_ids),
+                                         "files": {f: str(paths[f]) for f in merge.formats}})
+    except Exception as exc:
+        if is_disk_error(exc):
+            raise
+        store.mark_failed("merge", "run", exc)
+        return task_report("merge", "merge", started, clock, failed=("run",))
+    return task_report("merge", "merge", started, clock, computed=("run",), num_points=total)
+
+
+def _merge_section(config: dict):
+    from configs.loader import build_dataclass
+    from pipeline.config import MergeSection
+
+    return build_dataclass(MergeSection, config.get("merge") or {}, where="merge")
+
+
+def verify(run: PlanContext) -> list[Task]:
+    """Forget the merge when one of its clouds is missing or holds another count."""
+    from pipeline.io.las import read_las_point_count
+    from pipeline.io.ply_merge import read_ply_header
+
+    store = run.store
+    if not store.is_done("merge", "run"):
+        return []
+    merge = run.ctx.config.merge
+    count = (store.done_record("merge", "run") or {}).get("num_points")
+    for path in (merge.path(run.ctx.out, fmt) for fmt in merge.formats):
+        try:
+            found = (read_ply_header(path).count if path.suffix == ".ply"
+                     else read_las_point_count(path))
+        except (OSError, ValueError):
+            found = None
+        if found != count:
+            log.warning("%s is missing or damaged; it is merged again", path)
+            store.forget("merge", "run")
+            break
+    return []
+
+
+def _outputs(out, config: dict) -> list[Output]:
+    """The merged clouds (named after ``merge.file_name``): those of ``merge.formats`` are
+    products; the PLY they are converted from is always listed (the report shows it absent
+    when ``merge.formats`` leaves it out)."""
+    merge = _merge_section(config)
+    return [Output(path, f"point cloud ({fmt.upper()})",
+                   "product" if fmt in merge.formats else "aux", counted=True)
+            for fmt, path in merge.paths(out).items()]
+
+
+STAGE = Stage(name="merge", keyed_by="run", upstream=("fuse",), plan=plan, task=task,
+              verify=verify, config_sections=("merge",), outputs=_outputs)

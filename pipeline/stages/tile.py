@@ -1,0 +1,124 @@
+"""The tile stage: one task cuts the ground plane under the filtered views into tiles and
+assigns each view to the tiles its points reach (``tiling.layout``), writing ``OUT/tiles.json``.
+
+Key: "run". With the DSM on, the tile edges lie on the raster's cell edges and the plan holds
+the raster (its cell: ``dsm.cell_m`` or ``dsm.gsd_multiple`` x the views' median ground sample
+distance). Fingerprint ``config/tile``: tile, and dsm.enabled, dsm.cell_m, dsm.gsd_multiple.
+The plan is made of the views the filter holds: when they change, the stage is done again.
+"""
+
+from __future__ import annotations
+
+import logging
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.run_folder import (RASTER_DIR, TILE_DIR, TILE_PLAN_FILE, TileEntry, TilePlan,
+                                 raster_products, read_tile_plan, write_tile_plan)
+from pipeline.stages.records import PlanContext, RunContext, Task, TaskReport, task_key
+from pipeline.stages.spec import Output, Stage
+from pipeline.stages.worker import task_report, worker_scene
+from tiling import GroundFrame
+from tiling.layout import layout_tiles, median_gsd_m, raster_cell_m
+
+log = logging.getLogger("pipeline.stages")
+
+
+def plan(run: PlanContext) -> list[Task]:
+    """The tile task, unless the plan is done and made of the views the filter holds now."""
+    store = run.store
+    if store.is_done("tile", "run"):
+        tile_plan = read_tile_plan(run.ctx.out)
+        if tile_plan is not None and list(tile_plan.views) == store.done_keys("filter"):
+            return []
+        log.info("the tile plan does not match the filtered views: tiling again")
+        store.forget("tile", "run")
+    return [Task(task_key("tile", "run", run.token), "tile", ("run",), task, (run.ctx,))]
+
+
+def _view_depths(store, scene, views) -> list[float | None]:
+    """Per view, the median kept depth its filter marker holds (the middle of the depth range
+    for views filtered by an older d2hc; None without either)."""
+    depths = []
+    for v in views:
+        view = scene.views[v]
+        depth = (store.done_record("filter", v) or {}).get("median_depth")
+        if depth is None and view.depth_min and view.depth_max:
+            depth = 0.5 * (view.depth_min + view.depth_max)
+        depths.append(depth)
+    return depths
+
+
+def make_tile_plan(ctx: RunContext, store) -> TilePlan:
+    """The tile plan of the views the filter stage holds (their bounds and point counts)."""
+    views = store.done_keys("filter")
+    bounds = np.stack([store.read("ground_bounds", v) for v in views]) if views \
+        else np.zeros((0, 4))
+    counts = np.array([int(store.read("num_points", v)) for v in views], dtype=np.int64)
+    # views whose filter kept no point have no bounds (NaN): they shape no tile
+    with_points = (counts > 0) & np.isfinite(bounds).all(axis=1)
+    if not with_points.any():
+        return TilePlan(None, (), tuple(views), 0)
+    kept = np.flatnonzero(with_points)
+    gsd = cell = None
+    if ctx.config.dsm.enabled:
+        scene = worker_scene(ctx)
+        shaping = [views[i] for i in kept]
+        gsd = median_gsd_m(_view_depths(store, scene, shaping),
+                           [scene.views[v].K for v in shaping])
+        dsm = ctx.config.dsm
+        cell = raster_cell_m(dsm.cell_m, dsm.gsd_multiple, gsd)
+    layout = layout_tiles(GroundFrame.from_dict(ctx.ground_frame), ctx.config.tile.tiling(),
+                          bounds[kept], counts[kept], ctx.config.fuse.voxel_size_m,
+                          ctx.products, cell)
+    tiles = []
+    for t, members in enumerate(layout.members):
+        if len(members):
+            own = kept[members]
+            tiles.append(TileEntry(t, layout.grid.tile_id(t), tuple(int(views[i]) for i in own),
+                                   int(counts[own].sum())))
+    return TilePlan(layout.grid, tuple(tiles), tuple(views), int(counts.sum()), layout.raster,
+                    gsd)
+
+
+def task(ctx: RunContext, *after) -> TaskReport:
+    """Write ``OUT/tiles.json`` and drop the tile files and raster blocks of an earlier plan."""
+    started, clock = time.time(), time.perf_counter()
+    store = ctx.store()
+    if store.is_done("tile", "run"):
+        return task_report("tile", "tile", started, clock, skipped=("run",))
+    tile_plan = make_tile_plan(ctx, store)
+    write_tile_plan(ctx.out, tile_plan)
+    keep = {f"{t.id}.ply" for t in tile_plan.tiles}
+    folder = Path(ctx.out) / TILE_DIR
+    folder.mkdir(exist_ok=True)
+    for stale in folder.iterdir():
+        if stale.name not in keep:
+            stale.unlink()
+    remove_raster_products(ctx.out)   # made on an earlier plan's raster
+    store.mark_done("tile", "run", {"num_tiles": len(tile_plan.tiles),
+                                    "num_views": len(tile_plan.views),
+                                    "num_points": tile_plan.num_points})
+    return task_report("tile", "tile", started, clock, computed=("run",),
+                       num_points=tile_plan.num_points)
+
+
+def remove_raster_products(out: str) -> None:
+    """Delete ``OUT/rasters`` and the DSM, orthophoto and their previews (made on an earlier
+    plan's raster)."""
+    shutil.rmtree(Path(out) / RASTER_DIR, ignore_errors=True)
+    for stage in ("dsm", "ortho"):
+        for path in raster_products(out, stage):
+            path.unlink(missing_ok=True)
+
+
+def _outputs(out: Path, config: dict) -> list[Output]:
+    return [Output(out / TILE_PLAN_FILE, "tile plan (JSON)")]
+
+
+STAGE = Stage(name="tile", keyed_by="run", upstream=("filter",), plan=plan, task=task,
+              config_sections=("tile",),
+              config_fields={"dsm": ("enabled", "cell_m", "gsd_multiple")}, outputs=_outputs)
