@@ -15,5 +15,6 @@ from fusion.tile_cloud import TileAssembler, TileCloud, merge_keys, view_part, v
 __all__ = [
     "FilterConfig", "FilterResult", "Reprojection", "ViewPoints", "backproject",
     "check_consistency", "concat_view_points", "filter_depth", "normals_from_depth", "reproject",
-    "stack_depth_maps", "view_points", "TileAssembler", "TileCloud", "merge_keys", "view_part", "voxel_average",
+    "stack_depth_maps", "view_points", "TileAssembler", "TileCloud", "merge_keys", "view_part",
+    "voxel_average",
 ]

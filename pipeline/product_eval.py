@@ -1,8 +1,9 @@
 """The raster products against ground truth: a DSM against a ground-truth cloud rasterised on
 its grid, an orthophoto against the synthetic generator's true orthophoto.
 
-The DSM's tags (``pipeline.io.geotiff``, written by ``pipeline.stages.dsm``) hold its product frame, so a cloud in the
-scene's file coordinates is mapped onto the raster's grid exactly as the fused points were.
+The DSM's tags (``pipeline.io.geotiff``, written by ``pipeline.stages.dsm``) hold its product
+frame, so a cloud in the scene's file coordinates is mapped onto the raster's grid exactly as
+the fused points were.
 """
 
 from __future__ import annotations

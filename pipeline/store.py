@@ -15,9 +15,11 @@ same for chunks). The order is: remove the key's done marker, write all of its c
 the marker; a view whose chunks exist without a marker is redone. Chunks carry a crc32c
 checksum, so a chunk damaged after the fact (a crash that lost buffered writes, a bad disk)
 fails to read; ``is_done(..., verify=True)`` then drops the marker so the view is redone.
-Workers open the store from its path (``RunStore`` pickles as its path); only the driver
-creates the store, changes its attributes or calls ``restart_from``, with no worker running.
-Only local paths are supported.
+Which stages and per-view arrays a store has, their keys and fingerprints, and what a
+restart clears come from the stage registry it is opened with (``pipeline.stages``: this
+module imports only its types). Workers open the store from its path (``RunStore`` pickles as
+its path and registry); only the driver creates the store, changes its attributes or calls
+``restart_from`` / ``clear``, with no worker running. Only local paths are supported.
 """
 
 from __future__ import annotations

@@ -13,7 +13,8 @@ def run(args: argparse.Namespace) -> int:
     from pipeline.report import write_report
     from pipeline.stages.registry import REGISTRY
 
-    write_report(args.out, REGISTRY)   # logs what it wrote; NoRunError (a FileNotFoundError): exit 2
+    # logs what it wrote; NoRunError (a FileNotFoundError): exit 2
+    write_report(args.out, REGISTRY)
     return 0
 
 

@@ -1,9 +1,9 @@
 """Executing a task list: in this process one task after another, or on a Dask cluster.
 
-Both executors take tasks in dependency order (each stage's ``plan``, ``pipeline.stages``) and return one
-``Outcome`` per task: its ``TaskReport`` or the error that stopped it. A task whose dependency
-failed is not run (in-process) or fails with that dependency's error (Dask); either way its
-outcome carries an error, and the driver records it against the task's keys. Progress is shown
+Both executors take tasks in dependency order (each stage's ``plan``, ``pipeline.stages``) and
+return one ``Outcome`` per task: its ``TaskReport`` or the error that stopped it. A task whose
+dependency failed is not run (in-process) or fails with that dependency's error (Dask); either
+way its outcome carries an error, and the driver records it against the task's keys. Progress is shown
 per stage as tqdm bars advanced as tasks complete (``as_completed``).
 """
 

@@ -123,7 +123,12 @@ def _outputs(out: Path, config: dict) -> list[Output]:
             Output(out / RASTER_DIR / DSM_FILLED, "the filled DSM (NumPy)")]
 
 
+def _count_keys(num_views: int, tile_plan, config: dict) -> int | None:
+    """One per tile plus the mosaic."""
+    return raster_keys(num_views, tile_plan, 1)
+
+
 STAGE = Stage(name="dsm", keyed_by="tile", upstream=("tile", "fuse", "merge"), plan=plan,
               task=task, verify=verify, config_sections=("dsm",), outputs=_outputs,
               extra_keys=(MOSAIC_KEY,),
-              count_keys=lambda num_views, tile_plan, config: raster_keys(num_views, tile_plan, 1))
+              count_keys=_count_keys)

@@ -140,9 +140,14 @@ def task(ctx: RunContext, views: tuple[int, ...], *after) -> TaskReport:
                        skipped=tuple(skipped), failed=tuple(failed), num_points=points)
 
 
+def verify(run: PlanContext) -> list[Task]:
+    """Read back the filtered views' chunks."""
+    return verify_views(run, "filter")
+
+
 STAGE = Stage(
     name="filter", keyed_by="view", upstream=("infer",), plan=plan, task=task,
-    verify=verify_views("filter"), config_sections=("filter", "ground"),
+    verify=verify, config_sections=("filter", "ground"),
     config_fields={"scene": ("crs",)},
     arrays=(ArraySpec("filtered_depth", "filter", "float32", None, 0.0),
             ArraySpec("mask", "filter", "bool", None, False),

@@ -39,6 +39,8 @@ def plan(run: PlanContext) -> list[Task]:
         return []
     done = set(run.store.done_keys("fuse"))
     pending = [t for t in tile_plan.tiles if t.id not in done]
+    if not pending:       # done, or no view kept a point (no grid)
+        return []
     size = run.ctx.config.cluster.fuse_tiles_per_task
     grid = tile_plan.grid.to_dict()
     tasks = []

@@ -75,19 +75,22 @@ def verify_task(ctx: RunContext, stage: str, views: tuple[int, ...], *after) -> 
                        computed=ok, failed=damaged)
 
 
-def verify_views(stage: str, views_per_task: int = 64):
-    """The ``verify`` hook of view stage ``stage``: tasks reading back the chunks of its done
-    views (a damaged view loses its marker and is redone)."""
-    def verify(run: PlanContext) -> list[Task]:
-        return [Task(task_key(f"verify_{stage}", b[0], run.token), f"verify_{stage}", b,
-                     verify_task, (run.ctx, stage, b))
-                for b in batches(run.store.done_keys(stage), views_per_task)]
-    return verify
+def verify_views(run: PlanContext, stage: str, views_per_task: int = 64) -> list[Task]:
+    """Tasks reading back the chunks of the views ``stage`` has done (a damaged view loses its
+    marker and is redone): the ``verify`` of the stages keyed by view."""
+    return [Task(task_key(f"verify_{stage}", b[0], run.token), f"verify_{stage}", b,
+                 verify_task, (run.ctx, stage, b))
+            for b in batches(run.store.done_keys(stage), views_per_task)]
+
+
+def verify(run: PlanContext) -> list[Task]:
+    """Read back the depth and probability chunks of the inferred views."""
+    return verify_views(run, "infer")
 
 
 STAGE = Stage(
     name="infer", keyed_by="view", upstream=(), plan=plan, task=task,
-    verify=verify_views("infer"), inputs=("scene", "checkpoint"),
+    verify=verify, inputs=("scene", "checkpoint"),
     config_sections=("scene", "model"),
     # how it runs, not what it computes (the checkpoint's bytes have their own fingerprint;
     # precision and compilation move depth only within the fast path's tested bounds); the

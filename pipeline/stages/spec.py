@@ -60,6 +60,10 @@ def _no_tasks(run) -> list:
     return []
 
 
+def _no_outputs(out: Path, config: dict) -> list[Output]:
+    return []
+
+
 @dataclass(frozen=True, eq=False)
 class Stage:
     """One stage of the run (the module docstring says how the fields are used).
@@ -90,7 +94,7 @@ class Stage:
     config_skipped: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
     """Fields of its sections that say how it runs, not what it computes: not fingerprinted."""
     arrays: tuple[ArraySpec, ...] = ()
-    outputs: Callable[[Path, dict], list[Output]] = lambda out, config: []
+    outputs: Callable[[Path, dict], list[Output]] = _no_outputs
     extra_keys: tuple[str, ...] = ()
     """Keys besides the tile ids of a tile-keyed stage (the dsm's "mosaic")."""
     count_keys: Callable | None = None

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from pipeline.config import load_run_config
+from pipeline.stages.registry import REGISTRY
 
 # Fast and deterministic: the plane sweep at D=24 on 128x96 views, one torch thread per worker.
 RUN_SETTINGS = ("model.estimator=planesweep", "model.depth.num_depths=24", "model.torch_threads=1",
@@ -25,9 +26,9 @@ def run_args(*extra: str) -> list[str]:
 
 def store_arrays(out) -> dict[str, np.ndarray]:
     """Every per-view array of a finished run, stacked (V, ...)."""
-    from pipeline.store import ARRAYS, RunStore
+    from pipeline.store import RunStore
 
-    store = RunStore.open(out)
+    store = RunStore.open(out, REGISTRY)
     return {a.name: np.stack([store.read(a.name, v) for v in range(store.shape[0])])
-            for a in ARRAYS}
+            for a in REGISTRY.arrays}
 

@@ -16,6 +16,7 @@ from pipeline.cli import main
 from pipeline.config import load_run_config
 from pipeline.runner.driver import prepare_run
 from pipeline.store import RunStore
+from pipeline.stages.registry import REGISTRY
 from run_helpers import run_config
 
 PHOTO_SIZE = (1600, 1200)
@@ -47,7 +48,7 @@ def test_run_reads_photos_at_768_px_and_says_so(photo_scene, tmp_path, caplog):
     caplog.set_level(logging.INFO, logger="d2hc.run")
     run, written = _prepared(photo_scene, tmp_path / "auto")
     assert {(v.width, v.height) for v in run.scene.views} == {(768, 576)}
-    assert RunStore.open(tmp_path / "auto").shape == (3, 576, 768)
+    assert RunStore.open(tmp_path / "auto", REGISTRY).shape == (3, 576, 768)
     assert written["scene"]["max_size_px"] == 768 == run.ctx.config.scene.max_size_px
     messages = [r.getMessage() for r in caplog.records if r.name == "d2hc.run"]
     assert ("scene.max_size_px auto: 1600x1200 photos resized to 768x576 (set "
@@ -55,8 +56,8 @@ def test_run_reads_photos_at_768_px_and_says_so(photo_scene, tmp_path, caplog):
     estimate = next(m for m in messages if m.startswith("estimate:"))
     assert "per view" in estimate and "GB" in estimate and "768x576" in estimate
     explicit, _ = _prepared(photo_scene, tmp_path / "explicit", "scene.max_size_px=768")
-    assert (RunStore.open(tmp_path / "auto").recorded_fingerprints()
-            == RunStore.open(tmp_path / "explicit").recorded_fingerprints())
+    assert (RunStore.open(tmp_path / "auto", REGISTRY).recorded_fingerprints()
+            == RunStore.open(tmp_path / "explicit", REGISTRY).recorded_fingerprints())
     full, _ = _prepared(photo_scene, tmp_path / "full", "scene.max_size_px=null")
     assert {(v.width, v.height) for v in full.scene.views} == {PHOTO_SIZE}
     smaller, _ = _prepared(photo_scene, tmp_path / "smaller", "scene.max_size_px=400")
@@ -68,8 +69,8 @@ def test_small_scenes_keep_their_fingerprints(run_scene, tmp_path):
     null, _ = _prepared(run_scene[0], tmp_path / "null", "scene.max_size_px=null")
     assert {(v.width, v.height) for v in auto.scene.views} == {(128, 96)}
     assert written["scene"]["max_size_px"] is None
-    assert (RunStore.open(tmp_path / "auto").recorded_fingerprints()
-            == RunStore.open(tmp_path / "null").recorded_fingerprints())
+    assert (RunStore.open(tmp_path / "auto", REGISTRY).recorded_fingerprints()
+            == RunStore.open(tmp_path / "null", REGISTRY).recorded_fingerprints())
 
 
 def test_info_prints_the_size_chosen_and_an_estimate(photo_scene, capsys):

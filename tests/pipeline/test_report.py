@@ -20,7 +20,8 @@ from pipeline.report import NoRunError, write_report
 from pipeline.report import inputs
 from pipeline.report.inputs import TaskRecord, coverage_stats, latest_run, read_task_records
 from pipeline.run_folder import REPORT_FILES_DIR
-from pipeline.store import FINGERPRINT_NAMES, STAGE_NAMES, RunStore
+from pipeline.store import RunStore
+from pipeline.stages.registry import REGISTRY
 
 V, H, W = 5, 40, 50                      # 2000 pixels per view
 KEPT = (0.1, 0.2, 0.4, 0.8)              # filter's kept share of views 0..3; view 4 fails
@@ -30,7 +31,8 @@ CONFIG = {"merge": {"file_name": "merged.ply", "formats": ["ply", "laz"]},
 
 
 def _store(out: Path) -> RunStore:
-    return RunStore.create_or_open(out, V, H, W, {n: f"fp-{n}" for n in FINGERPRINT_NAMES}, CONFIG)
+    return RunStore.create_or_open(out, REGISTRY, V, H, W,
+                                   {n: f"fp-{n}" for n in REGISTRY.fingerprint_names}, CONFIG)
 
 
 def _infer(store: RunStore, views) -> None:
@@ -95,7 +97,7 @@ def make_run(out: Path, complete: bool = True) -> Path:
     store.mark_done("merge", "run", {"num_points": 12345, "path": str(out / "merged.ply")})
     state.update({"state": "incomplete", "scheduler": "scheduler: tcp://127.0.0.1:1, 2 workers",
                   "finished_unix": RUN_START + 41.0,
-                  "stage_wall_s": {s: 1.5 for s in STAGE_NAMES}})
+                  "stage_wall_s": {s: 1.5 for s in REGISTRY.names}})
     (out / "run.json").write_text(json.dumps(state))
     for name, size in (("merged.ply", 1000), ("merged.laz", 300), ("dsm.tif", 4096),
                        ("ortho.tif", 2048)):
@@ -149,7 +151,7 @@ def _section(text: str, anchor: str) -> str:
 
 def test_complete_run_report(tmp_path):
     out = make_run(tmp_path / "out")
-    path = write_report(out)
+    path = write_report(out, REGISTRY)
     assert path == out / "report.html"
     text = path.read_text()
     page = _parse(text)
@@ -172,7 +174,7 @@ def test_complete_run_report(tmp_path):
         assert 'class="missing"' not in _section(text, anchor), anchor
 
     stages = _section(text, "stages")
-    for stage in STAGE_NAMES:
+    for stage in REGISTRY.names:
         assert f"<td>{stage}</td>" in stages
     infer_row = re.search(r"<tr><td>infer</td>(.*?)</tr>", stages).group(1)
     cells = re.findall(r">([^<]*)</td>", infer_row)
@@ -203,7 +205,7 @@ def test_complete_run_report(tmp_path):
 
 def test_partial_run_says_what_is_missing(tmp_path):
     out = make_run(tmp_path / "out", complete=False)
-    text = write_report(out).read_text()
+    text = write_report(out, REGISTRY).read_text()
     missing = " ".join(re.findall(r'<p class="missing">(.*?)</p>', text, re.S))
     for said in ("ortho.png does not exist", "dsm_hillshade.png does not exist",
                  "rasters/coverage.npy does not exist", "tasks.jsonl does not exist",
@@ -219,10 +221,10 @@ def test_partial_run_says_what_is_missing(tmp_path):
 
 def test_rewrite_drops_images_of_inputs_now_gone(tmp_path):
     out = make_run(tmp_path / "out")
-    write_report(out)
+    write_report(out, REGISTRY)
     assert (out / REPORT_FILES_DIR / "ortho.png").is_file()
     (out / "ortho.png").unlink()
-    text = write_report(out).read_text()
+    text = write_report(out, REGISTRY).read_text()
     assert not (out / REPORT_FILES_DIR / "ortho.png").exists()
     assert "ortho.png does not exist" in _section(text, "ortho")
 
@@ -230,7 +232,7 @@ def test_rewrite_drops_images_of_inputs_now_gone(tmp_path):
 def test_damaged_input_costs_only_its_section(tmp_path):
     out = make_run(tmp_path / "out")
     (out / "eval.json").write_text("{not json")
-    text = write_report(out).read_text()
+    text = write_report(out, REGISTRY).read_text()
     assert "could not be built: ValueError" in _section(text, "quality")
     assert "eval.json: not valid JSON" in _section(text, "quality")
     assert 'class="missing"' not in _section(text, "workers")
@@ -238,9 +240,9 @@ def test_damaged_input_costs_only_its_section(tmp_path):
 
 def test_no_run_is_an_error(tmp_path):
     with pytest.raises(NoRunError, match="holds no d2hc run"):
-        write_report(tmp_path)
+        write_report(tmp_path, REGISTRY)
     with pytest.raises(NoRunError, match="no such run folder"):
-        write_report(tmp_path / "absent")
+        write_report(tmp_path / "absent", REGISTRY)
 
 
 # --- the numbers behind the sections -------------------------------------------------------------
@@ -332,7 +334,7 @@ def test_page_loads_in_headless_chromium(tmp_path):
     """Chromium opens the page and decodes every image. The check runs on a copy of the page
     with a small script added (the report itself has none), beside it so paths resolve alike."""
     out = make_run(tmp_path / "out")
-    text = write_report(out).read_text()
+    text = write_report(out, REGISTRY).read_text()
     count = len(_parse(text).images)
     check = out / "_check.html"
     check.write_text(text.replace("</body>", _CHECK))

@@ -11,9 +11,9 @@ from configs import preset_path
 from configs.loader import ConfigError
 from pipeline.cluster_sizing import local_sizing
 from pipeline.commands.run import cluster_overrides, parse_adapt
-from pipeline.config import STAGE_SECTIONS, RunConfig, load_run_config, stage_config
+from pipeline.config import RunConfig, load_run_config, stage_config
 from pipeline.fingerprint import config_fingerprint
-from pipeline.store import FINGERPRINT_NAMES
+from pipeline.stages.registry import REGISTRY
 
 
 def test_preset_holds_every_default_with_a_comment():
@@ -32,12 +32,14 @@ def test_the_paper_filter_preset_restores_the_papers_check():
 
 
 def test_stage_fingerprints_cover_their_sections_only():
-    assert set(STAGE_SECTIONS) == {n for n in FINGERPRINT_NAMES if n.startswith("config/")}
+    stages = [s for s in REGISTRY if s.config_fingerprint]
+    assert {s.config_fingerprint for s in stages} == {
+        n for n in REGISTRY.fingerprint_names if n.startswith("config/")}
     base = RunConfig()
 
     def prints(*overrides):
         config = load_run_config(None, list(overrides))
-        return {n: config_fingerprint(stage_config(config, n)) for n in STAGE_SECTIONS}
+        return {s.config_fingerprint: config_fingerprint(stage_config(config, s)) for s in stages}
 
     ref = prints()
     changed = {o: {n for n, f in prints(o).items() if f != ref[n]} for o in (

@@ -12,6 +12,7 @@ from fusion.metrics import cloud_metrics
 from pipeline.cli import main
 from pipeline.io.ply import read_ply
 from pipeline.store import RunStore
+from pipeline.stages.registry import REGISTRY
 from run_helpers import run_args, run_config
 
 
@@ -36,7 +37,7 @@ def test_merged_cloud_matches_ground_truth(reference_run, run_scene):
     assert by_stage["infer"].computed == 8 and by_stage["filter"].computed == 8
     resolved = to_dict(run_config("scene.max_size_px=null"))   # auto, on 128x96 files
     assert yaml.safe_load((out / "config.yaml").read_text()) == resolved
-    assert RunStore.open(out).config == resolved
+    assert RunStore.open(out, REGISTRY).config == resolved
 
 
 def test_every_point_names_the_view_it_was_seen_from(reference_run, run_scene):
@@ -58,7 +59,7 @@ def test_every_point_names_the_view_it_was_seen_from(reference_run, run_scene):
 
 def test_depth_stored_per_view_and_model_built_once_per_worker(reference_run, run_scene):
     out, summary = reference_run
-    store = RunStore.open(out)
+    store = RunStore.open(out, REGISTRY)
     assert store.shape == (8, 96, 128)
     infer = [r for r in summary.reports if r.stage == "infer"]
     assert sorted(v for r in infer for v in r.computed) == list(range(8))
@@ -100,7 +101,7 @@ def test_network_estimator_end_to_end(run_scene, tmp_path, capsys):
         "model.compile=false")])   # the compiled step: tests/model/test_fast_path.py
     text = capsys.readouterr().out
     assert status == 0, text
-    store = RunStore.open(out)
+    store = RunStore.open(out, REGISTRY)
     for v in range(8):  # garbage depth, but inside each view's hypotheses' range
         depth = store.read("depth", v)
         prob = store.read("prob", v)

@@ -17,6 +17,7 @@ from distributed.diagnostics.plugin import WorkerPlugin
 from pipeline.cli import main
 from pipeline.runner import run_pipeline
 from pipeline.store import RunStore
+from pipeline.stages.registry import REGISTRY
 from run_helpers import run_args, run_config, store_arrays
 
 cloudpickle.register_pickle_by_value(sys.modules[__name__])   # workers cannot import tests
@@ -111,7 +112,7 @@ def test_unreadable_image_is_recorded_and_the_rest_completes(run_scene, referenc
     broken = {v for v in range(8)
               if v == 5 or 5 in scene_views.neighbor_indices(v, config.model.num_source_views)}
     assert 1 < len(broken) < 8
-    store = RunStore.open(out)
+    store = RunStore.open(out, REGISTRY)
     failures = {(f.stage, f.key): f for f in store.failures()}
     assert set(failures) == {(stage, v) for stage in ("infer", "filter") for v in broken}
     for v in broken:

@@ -7,21 +7,30 @@ import numpy as np
 
 from pipeline.config import load_run_config
 from pipeline.runner.execute import DependencyFailed, run_in_process
-from pipeline.runner.plan import plan_view_stages
-from pipeline.runner.tasks import RunContext, Task, TaskReport
 from pipeline.scene import Scene, View
+from pipeline.stages import filter as view_filter
+from pipeline.stages import infer
+from pipeline.stages.records import PlanContext, RunContext, Task, TaskReport
+from pipeline.stages.registry import REGISTRY
+from pipeline.store import RunStore
 
 
-def test_plan_filter_waits_for_its_views_and_neighbours_infer_only():
+def test_plan_filter_waits_for_its_views_and_neighbours_infer_only(tmp_path):
     neighbours = {0: (1,), 1: (0, 2), 2: (1,), 3: (4,), 4: (3,), 5: (4,)}
     views = [View(f"{i:08d}", f"/x/{i}.jpg", 8, 8, np.eye(3), np.eye(4),
                   neighbors=tuple((j, 1.0) for j in neighbours[i])) for i in range(6)]
     scene = Scene("/x", "mvsnet", tuple(views))
     config = load_run_config(None, ["cluster.infer_views_per_task=2",
                                     "cluster.filter_views_per_task=2", "cluster.use_gpu=true"])
-    ctx = RunContext("/out", "/x", "/out/work", "s", "c", {}, {}, config)
-    # views 0 and 1 were inferred by an earlier run: no task, no dependency
-    tasks = plan_view_stages(ctx, scene, [2, 3, 4, 5], range(6), "tok")
+    out = tmp_path / "out"
+    ctx = RunContext(str(out), "/x", str(out / "work"), "s", "c", {}, {}, config, REGISTRY)
+    store = RunStore.create_or_open(out, REGISTRY, 6, 8, 8,
+                                    {n: "x" for n in REGISTRY.fingerprint_names}, {})
+    for v in (0, 1):   # inferred by an earlier run: no task, no dependency
+        store.mark_done("infer", v)
+    run = PlanContext(store, scene, ctx, token="tok")
+    run.batch = infer.plan(run)
+    tasks = run.batch + view_filter.plan(run)
     by_key = {t.key: t for t in tasks}
     assert [t.key for t in tasks] == ["infer-000002-tok", "infer-000004-tok", "filter-000000-tok",
                                       "filter-000002-tok", "filter-000004-tok"]
@@ -53,9 +62,9 @@ def test_in_process_execution_skips_the_dependants_of_a_failed_task():
 
 
 def _child_peak_mb(queue) -> None:
-    from pipeline.runner.stages import _peak_rss_mb
+    from pipeline.stages.worker import peak_rss_mb
 
-    queue.put(_peak_rss_mb())
+    queue.put(peak_rss_mb())
 
 
 def test_task_peak_memory_is_the_workers_own_not_its_spawning_parents():

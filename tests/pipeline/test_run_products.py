@@ -21,6 +21,7 @@ from pipeline.run_folder import read_tile_plan
 from pipeline.runner import run_pipeline
 from pipeline.store import RunStore
 from pipeline.runner.true_depth import seed_true_depth
+from pipeline.stages.registry import REGISTRY
 from run_helpers import run_config
 from tiling import ProductFrame
 
@@ -117,7 +118,7 @@ def test_tiled_rasters_equal_untiled(reference_run, copied_run):
 
 def test_restart_from_dsm_redoes_the_rasters_only(copied_run, capsys):
     out, scene = copied_run
-    store = RunStore.open(out)
+    store = RunStore.open(out, REGISTRY)
     merged = store.done_record("merge", "run")
     before = read_raster(out / "dsm.tif")[0]
     (out / "ortho.tif").unlink()

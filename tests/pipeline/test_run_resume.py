@@ -18,6 +18,7 @@ from pipeline.cli import main
 from pipeline.run_status import run_status
 from pipeline.runner import run_pipeline
 from pipeline.store import IncompatibleStoreError
+from pipeline.stages.registry import REGISTRY
 from run_helpers import run_args, run_config, store_arrays
 
 
@@ -57,7 +58,7 @@ def test_rerun_after_sigkill_redoes_only_unfinished_views(run_scene, reference_r
     assert 1 <= len(before) < 8, "the kill came too late to interrupt the infer stage"
     assert not (out / "merged.ply").exists()
     assert json.loads((out / "run.json").read_text())["state"] == "running"
-    status = run_status(out)            # the driver is gone: the run is reported as stopped
+    status = run_status(out, REGISTRY)  # the driver is gone: the run is reported as stopped
     assert status.state == "stopped"
     assert {s.stage: s.done for s in status.stages}["infer"] == len(before)
 

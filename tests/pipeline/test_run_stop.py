@@ -13,6 +13,7 @@ import time
 
 from pipeline.cli import main
 from pipeline.run_status import run_status
+from pipeline.stages.registry import REGISTRY
 from run_helpers import run_args
 
 
@@ -62,7 +63,7 @@ def test_sigterm_stops_the_run_resumably(run_scene, reference_run, tmp_path, cap
         assert noise not in err, err
     state = json.loads((out / "run.json").read_text())
     assert state["state"] == "stopped" and "SIGTERM" in state["error"]
-    assert run_status(out).state == "stopped"
+    assert run_status(out, REGISTRY).state == "stopped"
 
     capsys.readouterr()
     assert main(["run", str(run_scene[0]), str(out), "--no-progress", "--scheduler",

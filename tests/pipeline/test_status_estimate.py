@@ -13,7 +13,8 @@ import pytest
 from configs.loader import to_dict
 from pipeline.run_folder import TASK_LOG_FILE
 from pipeline.run_status import format_status, run_status
-from pipeline.store import FINGERPRINT_NAMES, RunStore
+from pipeline.store import RunStore
+from pipeline.stages.registry import REGISTRY
 from run_helpers import run_config
 
 NUM_VIEWS = 40
@@ -26,7 +27,8 @@ def _running_folder(out, done, tasks, slots=(("workers", 2), ("threads", 2), ("g
     to its done views, ``tasks`` lists this run's finished tasks as (stage, views, seconds,
     worker); one task of an earlier run (100 s a view) is in tasks.jsonl too."""
     started = time.time() - 60
-    store = RunStore.create_or_open(out, NUM_VIEWS, 8, 8, {n: "x" for n in FINGERPRINT_NAMES},
+    store = RunStore.create_or_open(out, REGISTRY, NUM_VIEWS, 8, 8,
+                                    {n: "x" for n in REGISTRY.fingerprint_names},
                                     to_dict(run_config(*config_overrides)))
     for stage, views in done.items():
         for v in views:
@@ -51,7 +53,7 @@ def _stage(status, name):
 def test_two_workers_finishing_together_give_the_rate_of_their_task_times(tmp_path):
     out = _running_folder(tmp_path / "out", {"infer": [0, 1]},
                           [("infer", (0,), 10.0, "h:1"), ("infer", (1,), 10.0, "h:2")])
-    status = run_status(out)
+    status = run_status(out, REGISTRY)
     infer = _stage(status, "infer")
     assert infer.rate_per_s == pytest.approx(0.2)        # 2 slots / 10 s per view
     assert infer.eta_s == pytest.approx(190.0)           # 38 views left
@@ -66,14 +68,14 @@ def test_two_workers_finishing_together_give_the_rate_of_their_task_times(tmp_pa
 def test_tasks_of_several_views_count_seconds_per_view(tmp_path):
     out = _running_folder(tmp_path / "out", {"infer": [0, 1, 2, 3]},
                           [("infer", (0, 1), 20.0, "h:1"), ("infer", (2, 3), 20.0, "h:2")])
-    assert _stage(run_status(out), "infer").eta_s == pytest.approx(36 * 10.0 / 2)
+    assert _stage(run_status(out, REGISTRY), "infer").eta_s == pytest.approx(36 * 10.0 / 2)
 
 
 def test_infer_and_filter_share_the_slots(tmp_path):
     out = _running_folder(tmp_path / "out", {"infer": [0, 1, 2, 3], "filter": [0, 1]},
                           [("infer", (0, 1), 20.0, "h:1"), ("infer", (2, 3), 20.0, "h:2"),
                            ("filter", (0, 1), 4.0, "h:1")])
-    status = run_status(out)
+    status = run_status(out, REGISTRY)
     assert _stage(status, "infer").eta_s == pytest.approx(180.0)
     assert _stage(status, "filter").eta_s == pytest.approx(38 * 2.0 / 2)
     assert status.eta_s == pytest.approx(180.0 + 38.0)
@@ -84,17 +86,17 @@ def test_slots_come_from_the_scheduler_line_or_the_workers_seen(tmp_path):
     three = _running_folder(tmp_path / "a", {"infer": [0, 1]}, tasks, slots=(),
                             scheduler=SCHEDULER.replace("2 workers, 2 threads",
                                                         "3 workers, 3 threads"))
-    assert _stage(run_status(three), "infer").eta_s == pytest.approx(38 * 10.0 / 3)
+    assert _stage(run_status(three, REGISTRY), "infer").eta_s == pytest.approx(38 * 10.0 / 3)
     seen = _running_folder(tmp_path / "b", {"infer": [0, 1]}, tasks, slots=(), scheduler=None)
-    assert _stage(run_status(seen), "infer").eta_s == pytest.approx(38 * 10.0 / 2)
+    assert _stage(run_status(seen, REGISTRY), "infer").eta_s == pytest.approx(38 * 10.0 / 2)
     adaptive = _running_folder(tmp_path / "d", {"infer": [0, 1]}, tasks,   # started at 0 workers
                                slots=(("workers", 0), ("threads", 0)),
                                scheduler=SCHEDULER.replace("2 workers, 2 threads",
                                                            "0 workers, 0 threads"))
-    assert _stage(run_status(adaptive), "infer").eta_s == pytest.approx(38 * 10.0 / 2)
+    assert _stage(run_status(adaptive, REGISTRY), "infer").eta_s == pytest.approx(38 * 10.0 / 2)
     alone = _running_folder(tmp_path / "c", {"infer": [0, 1]}, tasks, slots=(),
                             scheduler="scheduler: synchronous (every task in this process)")
-    assert _stage(run_status(alone), "infer").eta_s == pytest.approx(38 * 10.0)
+    assert _stage(run_status(alone, REGISTRY), "infer").eta_s == pytest.approx(38 * 10.0)
 
 
 def test_infer_on_gpu_workers_has_their_slots(tmp_path):
@@ -102,12 +104,12 @@ def test_infer_on_gpu_workers_has_their_slots(tmp_path):
                           [("infer", (0,), 10.0, "gpu:1"), ("infer", (1,), 10.0, "gpu:1")],
                           slots=(("workers", 5), ("threads", 5), ("gpu_workers", 1)),
                           config_overrides=("cluster.use_gpu=true",))
-    assert _stage(run_status(out), "infer").eta_s == pytest.approx(380.0)
+    assert _stage(run_status(out, REGISTRY), "infer").eta_s == pytest.approx(380.0)
 
 
 def test_a_stage_without_finished_tasks_in_this_run_is_not_estimated(tmp_path):
     out = _running_folder(tmp_path / "out", {"infer": [0]}, [])   # only the earlier run's task
-    status = run_status(out)
+    status = run_status(out, REGISTRY)
     assert _stage(status, "infer").rate_per_s is None and _stage(status, "infer").eta_s is None
     assert "infer" in status.eta_unknown
 
@@ -120,6 +122,6 @@ def test_a_real_run_records_its_slots_and_status_reads_its_tasks(reference_run):
     infer = [line for line in lines if line["stage"] == "infer" and line["computed"]
              and line["run_started_unix"] >= state["started_unix"]]
     per_view = sum(line["seconds"] for line in infer) / sum(len(line["computed"]) for line in infer)
-    status = run_status(out)
+    status = run_status(out, REGISTRY)
     assert _stage(status, "infer").rate_per_s == pytest.approx(2 / per_view)
     assert all(s.eta_s == 0.0 for s in status.stages)   # complete

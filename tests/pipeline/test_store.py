@@ -6,10 +6,11 @@ import pickle
 import numpy as np
 import pytest
 
-from pipeline.store import (FINGERPRINT_NAMES, CorruptChunkError, IncompatibleStoreError, RunStore)
+from pipeline.store import CorruptChunkError, IncompatibleStoreError, RunStore
+from pipeline.stages.registry import REGISTRY
 
 V, H, W = 6, 5, 7
-FPS = {name: f"fp-{name}" for name in FINGERPRINT_NAMES}
+FPS = {name: f"fp-{name}" for name in REGISTRY.fingerprint_names}
 CONFIG = {"infer": {"num_depths": 256}, "filter": {"prob_min": 0.4}}
 
 
@@ -29,7 +30,8 @@ def _filter_arrays(view):
 
 
 def _store(tmp_path, **kw):
-    return RunStore.create_or_open(tmp_path / "out", V, H, W, kw.pop("fps", FPS), CONFIG, **kw)
+    return RunStore.create_or_open(tmp_path / "out", REGISTRY, V, H, W, kw.pop("fps", FPS),
+                                   CONFIG, **kw)
 
 
 def _chunk_file(store, name, view):
@@ -41,7 +43,7 @@ def test_round_trip(tmp_path):
     store.write_view("infer", 0, **_infer_arrays(0))
     store.write_view("infer", 4, **_infer_arrays(4))
     store.write_view("filter", 0, **_filter_arrays(0))
-    again = pickle.loads(pickle.dumps(RunStore.open(tmp_path / "out")))
+    again = pickle.loads(pickle.dumps(RunStore.open(tmp_path / "out", REGISTRY)))
     for view in (0, 4):
         for name, expected in _infer_arrays(view).items():
             np.testing.assert_array_equal(again.read(name, view), expected)
@@ -125,7 +127,7 @@ def _worker(store, views, stage):
 
 
 def test_two_processes_writing_distinct_views_lose_nothing(tmp_path):
-    store = RunStore.create_or_open(tmp_path / "out", 24, H, W, FPS, CONFIG)
+    store = RunStore.create_or_open(tmp_path / "out", REGISTRY, 24, H, W, FPS, CONFIG)
     ctx = multiprocessing.get_context("spawn")
     jobs = [ctx.Process(target=_worker, args=(store, range(i, 24, 2), stage))
             for i in (0, 1) for stage in ("infer", "fuse")]
@@ -235,10 +237,11 @@ def test_a_store_of_an_older_d2hc_adopts_the_new_stages(tmp_path):
 def test_reopening_with_another_shape_is_a_clear_error(tmp_path):
     _store(tmp_path)
     with pytest.raises(IncompatibleStoreError, match=r"holds 6 views of 5x7.*this run has 6 views of 5x8"):
-        RunStore.create_or_open(tmp_path / "out", V, H, W + 1, FPS, CONFIG)
+        RunStore.create_or_open(tmp_path / "out", REGISTRY, V, H, W + 1, FPS, CONFIG)
     with pytest.raises(IncompatibleStoreError, match="holds 6 views"):
-        RunStore.create_or_open(tmp_path / "out", V + 1, H, W, FPS, CONFIG)
+        RunStore.create_or_open(tmp_path / "out", REGISTRY, V + 1, H, W, FPS, CONFIG)
     with pytest.raises(FileNotFoundError, match="no run store"):
-        RunStore.open(tmp_path / "elsewhere")
+        RunStore.open(tmp_path / "elsewhere", REGISTRY)
     with pytest.raises(ValueError, match="missing"):
-        RunStore.create_or_open(tmp_path / "new", V, H, W, {"scene": "x"}, CONFIG)
+        RunStore.create_or_open(tmp_path / "new", REGISTRY, V, H, W, {"scene": "x"},
+                                CONFIG)
