@@ -5,7 +5,7 @@ import numpy as np
 import torch
 
 from fusion.backproject import ViewPoints
-from fusion.tile_cloud import TileCloud, concat, merge_keys, view_part, voxel_average
+from fusion.tile_cloud import TileAssembler, TileCloud, concat, merge_keys, view_part, voxel_average
 
 
 def _view_points(points, pixels, c_geo=None, num_consistent=None):
@@ -51,3 +51,37 @@ def test_voxel_means_keep_the_first_key_and_the_largest_count():
     np.testing.assert_array_equal(out.colors, [[15, 0, 0], [0, 0, 50]])
     np.testing.assert_allclose(out.c_geo, [2, 3])
     np.testing.assert_array_equal(out.num_consistent, [2, 5])
+
+
+def _grid():
+    from tiling.grid import TileGrid
+    from tiling.ground import GroundFrame
+
+    return TileGrid(GroundFrame(np.eye(3), np.zeros(3)), (0.0, 0.0), 10.0, 1, 3)  # u cores
+
+
+def test_an_assembler_gives_each_point_to_the_one_tile_whose_core_holds_it():
+    grid = _grid()
+    a = _view_points([[1, 0, 0], [12, 0, 0], [25, 0, 0], [10, 0, 0]], [0, 1, 2, 3])
+    b = _view_points([[19, 5, 0], [21, 5, 0]], [4, 8])
+    assembler = TileAssembler(grid, [0, 1, 2], voxel_size_m=None, colors=True, normals=False)
+    assembler.add_view(a, 2, [0, 1, 2])
+    assembler.add_view(b, 5, [1, 2])
+    clouds = [assembler.cloud(t) for t in range(3)]
+    np.testing.assert_array_equal(clouds[0].points[:, 0], [1])
+    np.testing.assert_array_equal(clouds[1].points[:, 0], [12, 10, 19])      # 10: on an edge
+    np.testing.assert_array_equal(clouds[2].points[:, 0], [25, 21])
+    keys = np.concatenate([c.keys for c in clouds])
+    assert len(np.unique(keys)) == 6 and all((np.diff(c.keys) > 0).all() for c in clouds)
+
+
+def test_with_voxels_a_point_goes_to_the_tile_of_its_voxels_centre():
+    grid = _grid()
+    # voxels of 4 m: u in [8, 12) has its centre at 10, in tile 1; both points become one
+    vp = _view_points([[9.0, 1, 0], [11.0, 1, 0], [3.0, 1, 0]], [0, 1, 2])
+    assembler = TileAssembler(grid, [0, 1], voxel_size_m=4.0, colors=True, normals=False)
+    assembler.add_view(vp, 0, [0, 1])
+    tile0, tile1 = assembler.cloud(0), assembler.cloud(1)
+    np.testing.assert_allclose(tile1.points[:, 0], [10.0])
+    np.testing.assert_array_equal(tile1.keys, [0])          # the voxel keeps its first key
+    np.testing.assert_allclose(tile0.points[:, 0], [3.0])
