@@ -1,5 +1,6 @@
-"""Pure array functions: consistency filtering, depth fusion, back-projection, normals, a tile's
-fused cloud, metrics.
+"""Pure array functions: consistency filtering (and the dynamic check's lambda per view),
+depth fusion, back-projection, normals, a tile's fused cloud (which tile owns a point:
+``tile_cloud.TileAssembler``), DSM and orthophoto numerics, metrics.
 
 No file I/O here: given tensors and cameras (see each module's ``Convention:``), return tensors.
 ``fusion.metrics`` (depth and point-cloud metrics, open3d KD-trees) is imported on its own so

@@ -1,4 +1,6 @@
-"""Tile geometry on the ground plane: ground frame, tile grid (core + halo), view-to-tile assignment.
+"""Tile geometry on the ground plane: ground frame, tile grid (core + halo), view-to-tile assignment,
+and a run's tile layout (``tiling.layout``: grid and raster from the views' bounds, the ground
+sample distance the raster's cell comes from).
 
 Pure numpy, no I/O.
 """

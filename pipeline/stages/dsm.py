@@ -130,5 +130,4 @@ def _count_keys(num_views: int, tile_plan, config: dict) -> int | None:
 
 STAGE = Stage(name="dsm", keyed_by="tile", upstream=("tile", "fuse", "merge"), plan=plan,
               task=task, verify=verify, config_sections=("dsm",), outputs=_outputs,
-              extra_keys=(MOSAIC_KEY,),
               count_keys=_count_keys)

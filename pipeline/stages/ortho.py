@@ -212,4 +212,4 @@ def _count_keys(num_views: int, tile_plan, config: dict) -> int | None:
 
 STAGE = Stage(name="ortho", keyed_by="tile", upstream=("filter", "tile", "dsm"), plan=plan,
               task=task, verify=verify, config_sections=("ortho",), outputs=_outputs,
-              extra_keys=(GAINS_KEY, MOSAIC_KEY), count_keys=_count_keys)
+              count_keys=_count_keys)

@@ -70,7 +70,8 @@ class Stage:
 
     Hooks: ``plan(run: PlanContext) -> list[Task]`` the tasks still to do (empty: nothing to
     do, or not ready: its upstream is not complete); ``task(ctx, ...) -> TaskReport`` the
-    worker function its tasks call; ``verify(run: PlanContext) -> list[Task]`` on a resume,
+    worker function of its per-key tasks (a stage may have more, named by its plan: the
+    dsm's mosaic); ``verify(run: PlanContext) -> list[Task]`` on a resume,
     forget (``store.forget``) keys whose outputs are missing or damaged, or return tasks that
     read them back; ``outputs(out, config) -> list[Output]`` the files it writes for the
     resolved ``config`` (a dict, ``RunStore.config``); ``count_keys(num_views, tile_plan,
@@ -79,7 +80,8 @@ class Stage:
 
     name: str
     keyed_by: KeyKind
-    """view: view indices; tile: tile ids (and the names of ``extra_keys``); run: "run"."""
+    """view: view indices; tile: tile ids (and names of whole-scene keys: the dsm's "mosaic");
+    run: "run"."""
     upstream: tuple[str, ...] | Literal["all"]
     """The stages whose results this one reads or waits for ("all": every earlier stage)."""
     plan: Callable
@@ -95,8 +97,6 @@ class Stage:
     """Fields of its sections that say how it runs, not what it computes: not fingerprinted."""
     arrays: tuple[ArraySpec, ...] = ()
     outputs: Callable[[Path, dict], list[Output]] = _no_outputs
-    extra_keys: tuple[str, ...] = ()
-    """Keys besides the tile ids of a tile-keyed stage (the dsm's "mosaic")."""
     count_keys: Callable | None = None
     reads_outcome: bool = False
     """It describes the finished run (the report): the driver records the run's outcome in
