@@ -33,7 +33,7 @@ from pipeline.config import load_run_config
 from pipeline.image_io import read_depth_gt
 from pipeline.io.ply import read_ply
 from pipeline.product_eval import evaluate_dsm, evaluate_ortho
-from pipeline.readers import read_scene
+from pipeline.scene.readers import read_scene
 from pipeline.runner import run_pipeline
 from pipeline.runner.true_depth import seed_true_depth
 from pipeline.stages.registry import REGISTRY

@@ -7,7 +7,7 @@ Run: ``.venv/bin/python bench/depth_ranges.py [--seeds 6000 6001 6002 6003] [--v
 For each held-out survey (``d2hc synth``), tie points are drawn as a structure-from-motion
 model would have them: random surface pixels of every view back-projected with their true
 depth, each observed by every view whose true depth agrees with it (0.5%). The range of a view
-is then ``pipeline.view_selection.depth_ranges_from_points`` of the points it observes, for
+is then ``pipeline.scene.view_selection.depth_ranges_from_points`` of the points it observes, for
 several percentile / margin settings; the COLMAP reader uses (1, 99) and 0.25 (COLMAP's own
 x0.75 / x1.25). Printed per setting, over all views of all seeds: the share of ground-truth
 pixels outside the range (the depth the sweep can never find), the range's width in inverse
@@ -23,9 +23,9 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.image_io import read_depth_gt
-from pipeline.readers import read_scene
+from pipeline.scene.readers import read_scene
 from pipeline.synth import synthesize_scene
-from pipeline.view_selection import depth_ranges_from_points
+from pipeline.scene.view_selection import depth_ranges_from_points
 
 SETTINGS = (((0.0, 100.0), 0.0), ((1.0, 99.0), 0.25), ((1.0, 99.0), 0.10), ((1.0, 99.0), 0.05),
             ((2.0, 98.0), 0.05), ((5.0, 95.0), 0.05), ((0.5, 99.5), 0.05))

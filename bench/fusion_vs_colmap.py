@@ -53,7 +53,7 @@ from pipeline.colmap_workspace import INPUT_TYPE, write_dense_workspace
 from pipeline.image_io import read_depth_gt, read_image
 from pipeline.io.ply import PlyCloud, read_ply, write_ply
 from pipeline.pycolmap_import import pycolmap
-from pipeline.readers import read_scene
+from pipeline.scene.readers import read_scene
 from pipeline.synth import synthesize_scene
 
 

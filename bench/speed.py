@@ -48,7 +48,7 @@ from model.inference import SweepEngine
 from pipeline.checkpoints import DEFAULT_WEIGHTS, load_model
 from pipeline.inference import view_batch
 from pipeline.runtime import tune_malloc
-from pipeline.readers import read_scene
+from pipeline.scene.readers import read_scene
 from pipeline.synth import synthesize_scene
 from planesweep import timed
 

@@ -27,7 +27,7 @@ from model.hypotheses import DepthSampling
 from model.inference import SweepEngine
 from model.loss import depth_classification_loss
 from model.network import DHRMVSNet
-from pipeline.readers import read_scene
+from pipeline.scene.readers import read_scene
 from pipeline.runtime import tune_malloc
 from pipeline.synth import synthesize_scene
 from pipeline.training.loop import _to_tensors

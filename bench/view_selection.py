@@ -1,4 +1,4 @@
-"""Benchmark ``pipeline.view_selection.select_views`` on a synthetic aerial block.
+"""Benchmark ``pipeline.scene.view_selection.select_views`` on a synthetic aerial block.
 
 2,000 nadir cameras on a 40 x 50 grid (10 m spacing, 100 m above ground) and ground points,
 each seen by the cameras whose 50 m x 50 m footprint holds it (about 25 views per point,
@@ -15,7 +15,7 @@ import time
 
 import numpy as np
 
-from pipeline.view_selection import angle_weight, depth_ranges_from_points, select_views
+from pipeline.scene.view_selection import angle_weight, depth_ranges_from_points, select_views
 
 GRID = (40, 50)
 SPACING_M = 10.0

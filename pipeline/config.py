@@ -48,7 +48,7 @@ class SceneSection:
 
     max_size_px: int | Literal["auto"] | None = "auto"
     """Longest image side the network sees, px (images are resized, never up, then cropped);
-    "auto" = the file's size up to 768 px (``pipeline.sizing.AUTO_MAX_SIZE_PX``, the size the
+    "auto" = the file's size up to 768 px (``pipeline.scene.sizing.AUTO_MAX_SIZE_PX``, the size the
     network is trained for; the run logs what it chose); None = the file's size."""
     size_multiple: int = 4
     """Width and height are cropped to multiples of this (the network needs 4)."""

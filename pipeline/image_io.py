@@ -1,7 +1,7 @@
 """Reading a view's image and ground-truth depth at the size the network sees.
 
 Convention: arrays are row-major ``(H, W[, 3])`` with pixel (x, y) at ``[y, x]`` and integer
-pixel centres. ``View.transform`` (``pipeline/sizing.py``) is applied here: resize with
+pixel centres. ``View.transform`` (``pipeline/scene/sizing.py``) is applied here: resize with
 ``cv2.INTER_AREA`` when shrinking (linear when enlarging), then crop. Depth maps are resized by
 nearest neighbour on the same pixel-centre grid (source pixel ``floor((x + 0.5) / sx)``); 0 marks
 an invalid depth, and non-finite or negative values read as 0. EXIF orientation is ignored, as

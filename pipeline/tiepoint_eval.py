@@ -40,7 +40,7 @@ def _run_scene(out: Path):
     from configs.loader import build_dataclass
     from pipeline.config import SceneSection
     from pipeline.fingerprint import scene_fingerprint
-    from pipeline.readers import detect_layout, read_scene
+    from pipeline.scene.readers import detect_layout, read_scene
     from pipeline.run_folder import RUN_STATE_FILE, WORK_DIR, read_run_state
     from pipeline.stages.registry import REGISTRY
     from pipeline.store import RunStore
@@ -77,7 +77,7 @@ def _run_scene(out: Path):
 def _model_folders(scene: Scene, scene_path: Path, out: Path) -> tuple[Path, Path]:
     """(model folder, image folder) of the sparse model the run read: the undistorted one in
     ``OUT/work`` when the scene's views are its images, else the scene's own."""
-    from pipeline.readers.colmap import UNDISTORTED_DIR, find_colmap_model
+    from pipeline.scene.readers.colmap import UNDISTORTED_DIR, find_colmap_model
     from pipeline.run_folder import WORK_DIR
 
     undistorted = out.resolve() / WORK_DIR / UNDISTORTED_DIR

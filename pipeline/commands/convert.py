@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from pipeline.readers import read_scene
+from pipeline.scene.readers import read_scene
 from pipeline.writers.mvsnet import write_mvsnet_scene
 
 

@@ -36,7 +36,7 @@ def run(args: argparse.Namespace) -> int:
 
     from pipeline.image_io import write_png
     from pipeline.inference import DepthInferencer, describe_sweep, resolve_estimator
-    from pipeline.readers import read_scene
+    from pipeline.scene.readers import read_scene
 
     overrides = list(args.set or [])
     if args.checkpoint:

@@ -9,8 +9,8 @@ from collections import Counter
 
 import numpy as np
 
-from pipeline.readers import read_scene
-from pipeline.readers.colmap import DistortedModelError, describe_camera
+from pipeline.scene.readers import read_scene
+from pipeline.scene.readers.colmap import DistortedModelError, describe_camera
 from pipeline.scene import Scene
 
 # Views without neighbours listed one per line up to this many, then summarised.
@@ -76,7 +76,7 @@ def max_size_arg(text: str) -> int | str:
 
 def run(args: argparse.Namespace) -> int:
     from pipeline.config import load_run_config
-    from pipeline.sizing import describe_sizing
+    from pipeline.scene.sizing import describe_sizing
     from pipeline.view_cost import estimate_line
 
     overrides = list(args.set or [])

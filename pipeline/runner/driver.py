@@ -48,7 +48,7 @@ from pipeline.runner import cluster as clusters
 from pipeline.runner.execute import (DependencyFailed, Outcome, Progress, SchedulerLost,
                                      run_in_process, run_on_dask)
 from pipeline.scene import Scene
-from pipeline.sizing import describe_sizing, resolve_max_size
+from pipeline.scene.sizing import describe_sizing, resolve_max_size
 from pipeline.stages.records import PlanContext, RunContext, Task, TaskReport, run_token
 from pipeline.stages.registry import REGISTRY
 from pipeline.stages.spec import Registry, Stage
@@ -202,7 +202,7 @@ def prepare_run(scene_path: str | os.PathLike, out: str | os.PathLike, config: R
     and ``restart_from`` does not cover them, and ValueError when another driver is running.
     """
     from pipeline.inference import resolve_estimator
-    from pipeline.readers import read_scene
+    from pipeline.scene.readers import read_scene
 
     config = replace(config, model=resolve_estimator(config.model))
     refuse_url(out)

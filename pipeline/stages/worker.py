@@ -59,7 +59,7 @@ def task_report(stage: str, key: str, started: float, clock: float, **fields) ->
 
 def worker_scene(ctx: RunContext):
     """The run's ``Scene``, read once per process; RuntimeError when it changed on disk."""
-    from pipeline.readers import read_scene
+    from pipeline.scene.readers import read_scene
 
     section = ctx.config.scene
     key = (ctx.scene_path, ctx.work_dir, section, ctx.scene_fingerprint)

@@ -4,7 +4,7 @@ Layout under ``out_dir``::
 
     blended_images/%08d.jpg        rendered images (RGB, JPEG)
     cams/%08d_cam.txt              cam_from_world, K, DEPTH_MIN DEPTH_INTERVAL DEPTH_NUM DEPTH_MAX
-    cams/pair.txt                  source views from ``pipeline.view_selection`` on tie points
+    cams/pair.txt                  source views from ``pipeline.scene.view_selection`` on tie points
     rendered_depth_maps/%08d.pfm   exact depth (camera z, metres), 0 where no surface
     gt_points.ply                  surface points the cameras see (one per voxel), with colours
     synth_meta.json                seed, config, drawn parameters, GSD, bounds, counts
@@ -45,7 +45,7 @@ from pipeline.synth.observe import (VisibilityIndex, VoxelSampler, backproject, 
                                     sample_pixels)
 from pipeline.synth.render import RenderedView, render_view
 from pipeline.synth.world import World, build_world
-from pipeline.view_selection import select_views
+from pipeline.scene.view_selection import select_views
 
 log = logging.getLogger(__name__)
 

@@ -7,7 +7,7 @@ import logging
 from pathlib import Path
 
 from pipeline.io.atomic import atomic_folder, remove_leftovers, write_text_atomic
-from pipeline.readers import read_scene
+from pipeline.scene.readers import read_scene
 from pipeline.scene import Scene
 from pipeline.training.config import SceneFolders, SynthData
 

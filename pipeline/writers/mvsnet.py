@@ -22,7 +22,7 @@ from pathlib import Path
 from pipeline.image_io import read_image, write_image
 from pipeline.io.atomic import atomic_path, write_text_atomic
 from pipeline.io.mvsnet_cam import write_cam_file, write_pair_file
-from pipeline.readers.mvsnet import NAMES_FILE
+from pipeline.scene.readers.mvsnet import NAMES_FILE
 from pipeline.scene import Scene
 
 

@@ -14,7 +14,7 @@ from fusion.consistency import FilterConfig, filter_depth
 from fusion.metrics import cloud_metrics
 from pipeline.image_io import read_depth_gt
 from pipeline.io.ply import read_ply
-from pipeline.readers import read_scene
+from pipeline.scene.readers import read_scene
 from pipeline.synth import synthesize_scene
 
 

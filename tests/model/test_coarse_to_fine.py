@@ -14,7 +14,7 @@ from model.narrow import NarrowSampling, halve_views, inverse_depth_step, upsamp
 from model.streaming import ParabolaRefiner
 from pipeline.checkpoints import DEFAULT_WEIGHTS, load_model
 from pipeline.inference import coarse_cameras, coarse_size, view_batch
-from pipeline.readers import read_scene
+from pipeline.scene.readers import read_scene
 from pipeline.synth import synthesize_scene
 
 

@@ -24,7 +24,7 @@ from model.precision import resolve_precision
 from model.warping import BilinearTaps, bilinear_taps, gather_taps
 from pipeline.checkpoints import DEFAULT_WEIGHTS, load_model
 from pipeline.inference import view_batch
-from pipeline.readers import read_scene
+from pipeline.scene.readers import read_scene
 from pipeline.synth import synthesize_scene
 
 

@@ -8,9 +8,9 @@ import pytest
 
 from pipeline.commands import convert
 from pipeline.image_io import read_image
-from pipeline.readers import read_scene
+from pipeline.scene.readers import read_scene
 from pipeline.scene import Scene, View
-from pipeline.sizing import fit_scene
+from pipeline.scene.sizing import fit_scene
 from pipeline.writers.mvsnet import write_mvsnet_scene
 
 NAMES = ["DSC_0102", "DSC_0007", "aerial_b"]  # not integers, not in id order

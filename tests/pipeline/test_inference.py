@@ -36,7 +36,7 @@ def test_prob_radius_and_refinements_reach_the_depth_maps(run_scene, tmp_path):
     from model.config import ModelConfig
     from model.network import DHRMVSNet
     from pipeline.checkpoints import save_checkpoint
-    from pipeline.readers import read_scene
+    from pipeline.scene.readers import read_scene
     from model.hypotheses import DepthSampling
 
     torch.manual_seed(0)
@@ -74,7 +74,7 @@ def test_auto_depths_follow_the_view_and_equal_the_fixed_count_they_resolve_to(r
     import numpy as np
 
     from model.hypotheses import AUTO_MIN_DEPTHS, DepthSampling
-    from pipeline.readers import read_scene
+    from pipeline.scene.readers import read_scene
 
     scene = read_scene(run_scene[0])
     auto = ModelSection(estimator="planesweep",            # small views: quarter-pixel steps
@@ -96,7 +96,7 @@ def test_relative_depth_step_is_the_spacing_of_the_hypotheses_there(run_scene, s
     import torch
 
     from model.hypotheses import DepthSampling
-    from pipeline.readers import read_scene
+    from pipeline.scene.readers import read_scene
 
     scene = read_scene(run_scene[0])
     view = scene.views[2]
@@ -148,7 +148,7 @@ def test_passes_choose_the_coarse_to_fine_sweep_by_size(tmp_path, monkeypatch):
 def test_coarse_to_fine_depth_step_is_the_narrow_pass_spacing(run_scene):
     """The filter's lambda follows the final hypotheses: behind a coarse sweep of D planes (at
     half size), the narrow pass's step_ratio of its spacing."""
-    from pipeline.readers import read_scene
+    from pipeline.scene.readers import read_scene
 
     scene = read_scene(run_scene[0])
     single = ModelSection(passes="single")

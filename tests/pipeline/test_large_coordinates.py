@@ -13,7 +13,7 @@ from pipeline.io.geotiff import read_raster
 from pipeline.io.las import read_las
 from pipeline.io.mvsnet_cam import read_cam_file, write_cam_file
 from pipeline.io.ply import PlyCloud, read_ply, write_ply
-from pipeline.readers import read_scene
+from pipeline.scene.readers import read_scene
 from pipeline.runner import run_pipeline
 from run_helpers import run_config, store_arrays
 

@@ -18,11 +18,11 @@ BUSY = "while True:\n    blocks = [bytearray(3000) for _ in range(2000)]\n"   # 
 
 
 IMPORTS = {
-    "readers": "import pipeline.readers.colmap",
+    "readers": "import pipeline.scene.readers.colmap",
     "workspace": "import pipeline.colmap_workspace",
     # first imported in another thread, as in a Dask worker's task thread
     "thread": "import importlib, threading\nt = threading.Thread(target=importlib.import_module, "
-              "args=('pipeline.readers.colmap',))\nt.start()\nt.join()",
+              "args=('pipeline.scene.readers.colmap',))\nt.start()\nt.join()",
 }
 
 

@@ -6,7 +6,7 @@ import pytest
 
 from pipeline.image_io import read_depth_gt
 from pipeline.io.pfm import write_pfm
-from pipeline.readers import detect_layout, read_scene
+from pipeline.scene.readers import detect_layout, read_scene
 
 K = np.array([[300.5, 0.0, 31.75], [0.0, 301.25, 23.5], [0.0, 0.0, 1.0]])
 ROT = np.array([[0.6, -0.8, 0.0], [0.8, 0.6, 0.0], [0.0, 0.0, 1.0]])

@@ -5,9 +5,9 @@ import numpy as np
 import pycolmap
 import pytest
 
-from pipeline import readers
+from pipeline.scene import readers
 from pipeline.image_io import read_image
-from pipeline.readers import detect_layout, read_scene
+from pipeline.scene.readers import detect_layout, read_scene
 
 POINTS = np.array([[0.0, 0.0, 6.0], [-2.0, 1.2, 6.5], [2.1, -1.4, 5.5], [0.2, 1.6, 7.0],
                    [-1.8, -1.5, 6.2], [2.0, 0.9, 5.8]])

@@ -42,7 +42,7 @@ def test_merged_cloud_matches_ground_truth(reference_run, run_scene):
 
 def test_every_point_names_the_view_it_was_seen_from(reference_run, run_scene):
     """Provenance: a point's ``view`` is a view in whose image it lies, in front of the camera."""
-    from pipeline.readers import read_scene
+    from pipeline.scene.readers import read_scene
 
     cloud = read_ply(reference_run[0] / "merged.ply")
     scene = read_scene(run_scene[0])

@@ -105,7 +105,7 @@ def test_unreadable_image_is_recorded_and_the_rest_completes(run_scene, referenc
     text = capsys.readouterr().out
     assert "INCOMPLETE" in text
     # view 5 fails, and so do the views that use it as one of their source images
-    from pipeline.readers import read_scene
+    from pipeline.scene.readers import read_scene
 
     scene_views = read_scene(scene)
     config = run_config()

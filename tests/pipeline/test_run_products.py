@@ -16,7 +16,7 @@ from pipeline.io.geotiff import is_valid_cog, read_raster
 from pipeline.io.las import read_las
 from pipeline.io.ply import read_ply
 from pipeline.product_eval import evaluate_dsm
-from pipeline.readers import read_scene
+from pipeline.scene.readers import read_scene
 from pipeline.run_folder import read_tile_plan
 from pipeline.runner import run_pipeline
 from pipeline.store import RunStore

@@ -6,7 +6,7 @@ import pytest
 
 from pipeline.image_io import read_image
 from pipeline.scene import ImageTransform, Scene, View
-from pipeline.sizing import (AUTO_MAX_SIZE_PX, check_scene_sizes, describe_sizing, fit_scene,
+from pipeline.scene.sizing import (AUTO_MAX_SIZE_PX, check_scene_sizes, describe_sizing, fit_scene,
                              plan_transform, resolve_max_size, source_camera)
 
 K_SOURCE = np.array([[180.0, 0.0, 101.3], [0.0, 175.0, 77.9], [0.0, 0.0, 1.0]])

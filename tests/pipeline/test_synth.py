@@ -11,7 +11,7 @@ import pytest
 
 from pipeline.io.mvsnet_cam import read_cam_file, read_pair_file
 from pipeline.io.pfm import read_pfm
-from pipeline.readers import read_scene
+from pipeline.scene.readers import read_scene
 from pipeline.synth import SynthConfig, make_scene, render_views, synthesize_scene
 from pipeline.synth.materials import LABEL
 

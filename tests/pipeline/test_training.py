@@ -10,7 +10,7 @@ from configs import preset_path
 from configs.loader import apply_overrides, load_yaml
 from pipeline.checkpoints import load_model, read_checkpoint
 from pipeline.cli import main
-from pipeline.readers import read_scene
+from pipeline.scene.readers import read_scene
 from pipeline.synth import synthesize_scene
 from pipeline.training.config import TrainConfig
 from pipeline.training.loop import train

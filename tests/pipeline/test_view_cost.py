@@ -71,7 +71,7 @@ def test_network_estimate_matches_an_eager_sweep_and_scales_for_compiling():
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
 def test_no_estimate_for_a_device_this_machine_lacks(run_scene):
-    from pipeline.readers import read_scene
+    from pipeline.scene.readers import read_scene
 
     config = load_run_config(None, ["model.device=cuda", "model.estimator=planesweep"])
     assert estimate_line(config, read_scene(run_scene[0])) == (

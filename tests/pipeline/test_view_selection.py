@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from pipeline import view_selection
-from pipeline.view_selection import angle_weight, depth_ranges_from_points, select_views
+from pipeline.scene import view_selection
+from pipeline.scene.view_selection import angle_weight, depth_ranges_from_points, select_views
 
 
 def _random_case(seed=0, num_views=7, num_points=40):

@@ -1,10 +1,10 @@
 """Scene readers: detect a folder's layout and convert it into ``pipeline.scene.Scene``.
 
 Layouts, tried in this order: BlendedMVS, MVSNet / Tanks and Temples, COLMAP sparse model.
-Every reader converts to the one convention of ``pipeline/scene.py`` (OpenCV
+Every reader converts to the one convention of ``pipeline/scene/model.py`` (OpenCV
 ``cam_from_world``, K with integer pixel centres); ``read_scene`` then moves scenes far from
 the origin near it (``Scene.recentred``) and sizes the views for the network with
-``pipeline.sizing.fit_scene``.
+``pipeline.scene.sizing.fit_scene``.
 """
 
 from __future__ import annotations
@@ -12,10 +12,10 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from pipeline.readers.colmap import find_colmap_model, read_colmap
-from pipeline.readers.mvsnet import BLENDEDMVS, MVSNET, read_mvsnet_layout
+from pipeline.scene.readers.colmap import find_colmap_model, read_colmap
+from pipeline.scene.readers.mvsnet import BLENDEDMVS, MVSNET, read_mvsnet_layout
 from pipeline.scene import Scene
-from pipeline.sizing import MaxSize, fit_scene
+from pipeline.scene.sizing import MaxSize, fit_scene
 
 LAYOUTS = ("blendedmvs", "mvsnet", "colmap")
 _COLMAP_DESCRIPTION = ("colmap (sparse/ or sparse/0/ or the folder itself holding "
@@ -45,7 +45,7 @@ def read_scene(path: str | os.PathLike, work_dir: str | os.PathLike | None = Non
         work_dir: where a COLMAP model with distorted cameras gets its undistorted images
             (required for such a model, unused otherwise).
         max_size: longest image side in pixels after resizing (None: keep the file size;
-            "auto": at most ``pipeline.sizing.AUTO_MAX_SIZE_PX``).
+            "auto": at most ``pipeline.scene.sizing.AUTO_MAX_SIZE_PX``).
         multiple: views are centre-cropped to multiples of this (1 with max_size None reads
             every view exactly as stored).
     """

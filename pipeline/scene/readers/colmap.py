@@ -9,7 +9,7 @@ Cameras other than PINHOLE / SIMPLE_PINHOLE are undistorted first with
 ``pycolmap.undistort_images`` into ``work_dir/undistorted`` (reused on reruns once complete);
 without a ``work_dir`` such a model is an error, never read as if undistorted.
 View names are the image names without extension, ``/`` replaced by ``_``. Neighbours and depth
-ranges come from the sparse points (``pipeline.view_selection``). A ``d2hc sfm`` workspace's
+ranges come from the sparse points (``pipeline.scene.view_selection``). A ``d2hc sfm`` workspace's
 georeference (``d2hc_sfm.json``) sets ``Scene.crs`` and ``Scene.world_offset``.
 """
 
@@ -26,7 +26,7 @@ from pipeline.io.atomic import write_text_atomic
 from pipeline.pycolmap_import import pycolmap
 from pipeline.scene import Scene, View
 from pipeline.sfm.workspace import read_georeference
-from pipeline.view_selection import depth_ranges_from_points, select_views
+from pipeline.scene.view_selection import depth_ranges_from_points, select_views
 
 log = logging.getLogger(__name__)
 

@@ -1,7 +1,7 @@
 """Inference sizing: resize each view to a maximum side, then crop to a multiple of a stride.
 
 Convention:
-    Integer pixel centres (``pipeline/scene.py``). Resizing the file image from (W0, H0) to
+    Integer pixel centres (``pipeline/scene/model.py``). Resizing the file image from (W0, H0) to
     (Wr, Hr) scales x by ``sx = Wr / W0`` (y likewise) and maps a pixel centre x to
     ``(x + 0.5) * sx - 0.5`` (OpenCV's resize grid); the crop then subtracts its origin (ox, oy).
     As a matrix, ``view_from_source = [[sx, 0, 0.5 sx - 0.5 - ox], [0, sy, 0.5 sy - 0.5 - oy],
