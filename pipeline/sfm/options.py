@@ -36,12 +36,11 @@ class SfmOptions:
     cluster of a scheduler address, else local. Why (``bench/sfm_parallel.py``, 40 caliterra
     photos, copies at 1600 px, 2 cores): on one machine COLMAP already keeps every core busy in
     feature extraction (2 threads runnable 88 % of the time) and in matching, so a LocalCluster
-    can only add the copies, a sequential loop locally (18 s of about 110 s), against its 3-5 s
-    start and the merge; the runs measured (copies + features 0.38 x, matching 0.90 x the local
-    time with 2 single-threaded workers; 1.45 x and 1.76 x with 1 worker of 2 threads) came
-    from a machine shared with other jobs (load 4-17) and do not separate that small gain from
-    the noise. The batches pay where there are more cores than one machine's: a cluster of
-    several machines. Every path registered the same 40 of 40 photos. Mapping stays local."""
+    can only add the copies, a sequential loop locally (14 s of 84 s), against its 3 s start
+    and the merge. Measured on a quiet machine: with 2 single-threaded workers, copies +
+    features took 1.02x and matching 1.65x the local time (45.6 / 64.6 s against 44.9 / 39.0
+    s). The batches pay where there are more cores than one machine's: a cluster of several
+    machines. Every path registered the same 40 of 40 photos. Mapping stays local."""
     feature_batch_photos: int = 4
     """Dask: photos per copies-and-features task."""
     match_batch_pairs: int = 64
