@@ -30,6 +30,7 @@ import hashlib
 import json
 import logging
 import shutil
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -182,11 +183,27 @@ def match_task(batch: MatchBatch, workspace: str, options) -> str:
 
 
 # --- databases ------------------------------------------------------------------------------------
+def open_shared_database(path: Path, attempts: int = 12):
+    """``pycolmap.Database.open(path)`` for a database that other tasks open at the same time:
+    COLMAP opens a database for writing (it creates missing tables), so two processes opening
+    it at once can meet SQLite's lock ("database is locked"); each such attempt is retried after
+    a growing pause (0.05 s doubling, up to 1 s), ``attempts`` times in all."""
+    pause = 0.05
+    for attempt in range(attempts):
+        try:
+            return pycolmap.Database.open(str(path))
+        except RuntimeError:
+            if attempt == attempts - 1:
+                raise
+            time.sleep(pause)
+            pause = min(2 * pause, 1.0)
+
+
 def copy_images(source: Path, target: Path, pairs) -> dict[int, str]:
     """The images of ``pairs`` with their cameras, rigs, frames, keypoints and descriptors, from
     the database ``source`` into the new database ``target``, under the same ids; id -> name."""
     ids = sorted({i for pair in pairs for i in pair})
-    src = pycolmap.Database.open(str(source))
+    src = open_shared_database(source)
     dst = pycolmap.Database.open(str(target))
     try:
         for camera in src.read_all_cameras():
