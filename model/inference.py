@@ -185,7 +185,7 @@ class SweepEngine:
         refiner = ParabolaRefiner() if refinement == "parabola" else None
         for i in range(depth_hypotheses.shape[1]):
             # fresh strides: a slice's batch stride depends on D, and the compiled step's
-            # guards on it would recompile for every D (the warm-up's 2 planes included)
+            # guards on it would recompile for every D (the warm-up's 3 planes included)
             depth = depth_hypotheses[:, i].clone(memory_format=torch.contiguous_format)
             logit, states = self.step(context, depth, states)
             self.track(winner, refiner, logit, depth, i)

@@ -98,14 +98,6 @@ def worker_estimator(ctx: RunContext):
         return _ESTIMATORS[key]
 
 
-def reset_worker_caches() -> None:
-    """Forget the cached scene and estimator of this process (tests, benchmarks)."""
-    global _MODEL_LOADS
-    _SCENES.clear()
-    _ESTIMATORS.clear()
-    _MODEL_LOADS = 0
-
-
 def run_keyed(stage: str, key: str, ctx: RunContext, work) -> TaskReport:
     """Skip ``key`` when done, else run ``work(store) -> info`` (a dict for the done marker)
     and mark it done; per-key errors are recorded (disk errors stop the run)."""
