@@ -114,9 +114,10 @@ def test_lambda_from_depth_steps_keeps_more_points_the_more_steps_it_allows(run_
     from run_helpers import run_config
 
     kept = []
-    for steps in (0.25, 4.0):
-        summary = run_pipeline(run_scene[0], tmp_path / f"out_{steps}", run_config(
-            "cluster.scheduler_address=synchronous", f"filter.dynamic_depth_steps={steps}"))
+    for steps in (0.25, 4.0):    # the same depth maps, filtered again; no rasters needed
+        summary = run_pipeline(run_scene[0], tmp_path / "out", run_config(
+            "cluster.scheduler_address=synchronous", f"filter.dynamic_depth_steps={steps}",
+            "dsm.enabled=false", "ortho.enabled=false"), restart_from="filter" if kept else None)
         assert summary.complete
         kept.append(summary.num_points)
     assert 0 < kept[0] < kept[1]

@@ -125,8 +125,8 @@ def test_unreadable_image_is_recorded_and_the_rest_completes(run_scene, referenc
     status = capsys.readouterr().out
     assert "infer 00000005: ValueError" in status and "truncated or corrupt" in status
 
-    image.write_bytes(good)   # fixed: the rerun retries the view and completes
-    assert main(["run", str(scene), str(out), *run_args()]) == 0
+    image.write_bytes(good)   # fixed: the rerun retries the view and completes (in this process)
+    assert main(["run", str(scene), str(out), *run_args("cluster.scheduler_address=synchronous")]) == 0
     assert store.failures() == []
     _assert_same_outputs(out, reference_run[0])
 

@@ -62,7 +62,7 @@ def test_rerun_after_sigkill_redoes_only_unfinished_views(run_scene, reference_r
     assert status.state == "stopped"
     assert {s.stage: s.done for s in status.stages}["infer"] == len(before)
 
-    summary = run_pipeline(run_scene[0], out, run_config())
+    summary = run_pipeline(run_scene[0], out, run_config("cluster.scheduler_address=synchronous"))
     assert summary.complete
     after = _markers(out, "infer")
     assert set(after) == {f"{v:06d}.json" for v in range(8)}

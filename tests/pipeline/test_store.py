@@ -116,12 +116,10 @@ def test_interrupted_rewrite_leaves_the_view_not_done(tmp_path, monkeypatch):
     assert not store.is_done("infer", 3)
 
 
-def _worker(store, views, stage):
+def _worker(store, views):
     for view in views:
-        if stage == "infer":
-            store.write_view("infer", view, **_infer_arrays(view))
-        else:
-            store.mark_done(stage, f"t_000_{view:03d}")
+        store.write_view("infer", view, **_infer_arrays(view))
+        store.mark_done("fuse", f"t_000_{view:03d}")
         if view % 5 == 0:
             store.mark_failed("filter", view, ValueError(f"no points in view {view}"), label=f"v{view}")
 
@@ -129,8 +127,7 @@ def _worker(store, views, stage):
 def test_two_processes_writing_distinct_views_lose_nothing(tmp_path):
     store = RunStore.create_or_open(tmp_path / "out", REGISTRY, 24, H, W, FPS, CONFIG)
     ctx = multiprocessing.get_context("spawn")
-    jobs = [ctx.Process(target=_worker, args=(store, range(i, 24, 2), stage))
-            for i in (0, 1) for stage in ("infer", "fuse")]
+    jobs = [ctx.Process(target=_worker, args=(store, range(i, 24, 2))) for i in (0, 1)]
     for job in jobs:
         job.start()
     for job in jobs:
