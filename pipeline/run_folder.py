@@ -16,6 +16,9 @@ Layout::
     OUT/report.html, report_files/    the run report and its images
     OUT/eval.json                     quality figures (``d2hc demo``, ``d2hc eval --write``)
 
+``OUT`` may be a local folder or a URL on object storage (``pipeline.run_location``); the
+``*_name`` helpers name files relative to it, the ``*_path`` ones give local paths.
+
 The writers stay with the code that writes a file (the driver: run.json, tasks.jsonl and
 config.yaml; each stage its outputs), except the tile plan's, which is one line beside its
 format. This module imports nothing from ``pipeline.runner`` or ``pipeline.report``: the
@@ -24,16 +27,18 @@ runner writes the folder, and the report and ``d2hc status`` read it through her
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import socket
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 from tiling import TileGrid
 from tiling.raster import RasterGrid
 
-from pipeline.io.atomic import write_text_atomic
+from pipeline.run_location import run_location
 
 CONFIG_FILE = "config.yaml"
 RUN_STATE_FILE = "run.json"
@@ -54,44 +59,73 @@ REPORT_FILES_DIR = "report_files"
 EVAL_FILE = "eval.json"
 
 
-# --- paths ---------------------------------------------------------------------------------------
+# --- names and paths -----------------------------------------------------------------------------
+def tile_name(tile_id: str) -> str:
+    """Where the fuse stage writes the PLY of tile ``tile_id`` (relative to OUT)."""
+    return f"{TILE_DIR}/{tile_id}.ply"
+
+
+def tile_keys_name(tile_id: str) -> str:
+    """The (N,) int64 merge keys of tile ``tile_id``'s points (``.npy``, written by fuse)."""
+    return f"{TILE_DIR}/{tile_id}.keys.npy"
+
+
+def block_name(stage: str, tile_id: str) -> str:
+    """The block of tile ``tile_id`` of the raster of ``stage`` ("dsm" or "ortho")."""
+    return f"{RASTER_DIR}/{stage}/{tile_id}.npz"
+
+
+def raster_product_names(stage: str) -> list[str]:
+    """The files the mosaic of ``stage`` ("dsm" or "ortho") writes, relative to OUT."""
+    if stage == "dsm":
+        return [DSM_FILE, DSM_PREVIEW, f"{RASTER_DIR}/{DSM_FILLED}"]
+    return [ORTHO_FILE, ORTHO_PREVIEW, f"{RASTER_DIR}/{COVERAGE}"]
+
+
 def tile_plan_path(out: str | os.PathLike) -> Path:
     return Path(out) / TILE_PLAN_FILE
 
 
 def tile_path(out: str | os.PathLike, tile_id: str) -> Path:
-    """Where the fuse stage writes the PLY of tile ``tile_id``."""
-    return Path(out) / TILE_DIR / f"{tile_id}.ply"
+    """The PLY of tile ``tile_id`` in the local run folder ``out``."""
+    return Path(out) / tile_name(tile_id)
 
 
 def tile_keys_path(out: str | os.PathLike, tile_id: str) -> Path:
-    """The (N,) int64 merge keys of tile ``tile_id``'s points (``.npy``, written by fuse)."""
-    return Path(out) / TILE_DIR / f"{tile_id}.keys.npy"
+    return Path(out) / tile_keys_name(tile_id)
 
 
 def block_path(out: str | os.PathLike, stage: str, tile_id: str) -> Path:
-    """The block of tile ``tile_id`` of the raster of ``stage`` ("dsm" or "ortho")."""
-    return Path(out) / RASTER_DIR / stage / f"{tile_id}.npz"
+    return Path(out) / block_name(stage, tile_id)
 
 
 def raster_products(out: str | os.PathLike, stage: str) -> list[Path]:
-    """The files the mosaic of ``stage`` ("dsm" or "ortho") writes in run folder ``out``."""
-    out = Path(out)
-    if stage == "dsm":
-        return [out / DSM_FILE, out / DSM_PREVIEW, out / RASTER_DIR / DSM_FILLED]
-    return [out / ORTHO_FILE, out / ORTHO_PREVIEW, out / RASTER_DIR / COVERAGE]
+    """The files the mosaic of ``stage`` writes in the local run folder ``out``."""
+    return [Path(out) / name for name in raster_product_names(stage)]
+
+
+def work_folder(out: str | os.PathLike) -> Path:
+    """Where the scene readers put the files they make (undistorted images): ``OUT/work`` for a
+    local run folder; for one on object storage a local folder named after its URL, which each
+    worker makes for itself."""
+    location = run_location(out)
+    if location.is_local:
+        return location.local_path(WORK_DIR)
+    digest = hashlib.sha256(location.url.encode()).hexdigest()[:16]
+    return Path(tempfile.gettempdir()) / f"d2hc-work-{digest}"
 
 
 # --- the driver's state --------------------------------------------------------------------------
 def read_run_state(out: str | os.PathLike) -> dict | None:
     """``OUT/run.json`` (state, pid, host, times), or None before the first run."""
-    path = Path(out) / RUN_STATE_FILE
+    location = run_location(out)
     try:
-        return json.loads(path.read_text())
-    except FileNotFoundError:
+        return json.loads(location.read_bytes(RUN_STATE_FILE))
+    except (FileNotFoundError, NotADirectoryError):
         return None
     except ValueError as exc:
-        raise ValueError(f"{path}: unreadable run state ({exc})") from exc
+        raise ValueError(f"{location.display(RUN_STATE_FILE)}: unreadable run state ({exc})"
+                         ) from exc
 
 
 def driver_alive(state: dict | None) -> bool:
@@ -161,17 +195,20 @@ class TilePlan:
 
 
 def write_tile_plan(out: str | os.PathLike, plan: TilePlan) -> None:
-    """Write ``OUT/tiles.json`` through a temporary file and a rename."""
-    write_text_atomic(tile_plan_path(out), json.dumps(plan.to_dict()))
+    """Write ``OUT/tiles.json`` whole (a temporary file and a rename, or one upload)."""
+    run_location(out).write_text(TILE_PLAN_FILE, json.dumps(plan.to_dict()))
 
 
 def read_tile_plan(out: str | os.PathLike) -> TilePlan | None:
     """The tile plan of run folder ``out``, or None when the tile stage has not written one."""
-    path = tile_plan_path(out)
-    if not path.is_file():
+    location = run_location(out)
+    path = location.display(TILE_PLAN_FILE)
+    try:
+        text = location.read_bytes(TILE_PLAN_FILE)
+    except (FileNotFoundError, IsADirectoryError, NotADirectoryError):
         return None
     try:
-        return TilePlan.from_dict(json.loads(path.read_text()))
+        return TilePlan.from_dict(json.loads(text))
     except (ValueError, KeyError, TypeError) as exc:
         raise ValueError(f"{path}: unreadable tile plan ({exc}); rerun with --restart-from "
                          "tile") from exc

@@ -25,6 +25,7 @@ from pathlib import Path
 
 from pipeline.run_folder import (TASK_LOG_FILE, TilePlan, driver_alive, read_run_state,
                                  read_tile_plan)
+from pipeline.run_location import run_location
 from pipeline.stages.spec import Registry
 from pipeline.store import FailureRecord, RunStore
 
@@ -48,7 +49,8 @@ class StageStatus:
 class RunStatus:
     """A run folder's state: running / stopped (driver gone) / complete / incomplete / failed."""
 
-    out: Path
+    out: Path | str
+    """The run folder (its URL on object storage)."""
     state: str
     started_unix: float | None
     elapsed_s: float | None
@@ -74,17 +76,16 @@ def run_task_lines(out: Path, started_unix: float | None) -> list[dict]:
     unreadable lines (a full disk) are skipped."""
     lines = []
     try:
-        with open(out / TASK_LOG_FILE) as f:
-            for text in f:
-                try:
-                    line = json.loads(text)
-                except ValueError:
-                    continue
-                if isinstance(line, dict) and isinstance(line.get("run_started_unix"),
-                                                         (int, float)):
-                    lines.append(line)
+        data = run_location(out).read_bytes(TASK_LOG_FILE).decode("utf-8", errors="replace")
     except OSError:
         return []
+    for text in data.split("\n"):
+        try:
+            line = json.loads(text)
+        except ValueError:
+            continue
+        if isinstance(line, dict) and isinstance(line.get("run_started_unix"), (int, float)):
+            lines.append(line)
     if started_unix is None:
         started_unix = max((line["run_started_unix"] for line in lines), default=0.0)
     return [line for line in lines if line["run_started_unix"] >= started_unix]
@@ -123,7 +124,7 @@ def _gpu_slots(state: dict, config: dict) -> int | None:
 def run_status(out: str | os.PathLike, registry: Registry) -> RunStatus:
     """Read the state of run folder ``out``, whose stages are ``registry``'s;
     FileNotFoundError when it holds no run store."""
-    out = Path(out)
+    out = run_location(out).folder
     store = RunStore.open(out, registry)
     state = read_run_state(out) or {}
     started = state.get("started_unix")

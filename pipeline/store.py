@@ -15,11 +15,20 @@ same for chunks). The order is: remove the key's done marker, write all of its c
 the marker; a view whose chunks exist without a marker is redone. Chunks carry a crc32c
 checksum, so a chunk damaged after the fact (a crash that lost buffered writes, a bad disk)
 fails to read; ``is_done(..., verify=True)`` then drops the marker so the view is redone.
+
+On object storage (``OUT`` an ``s3://`` URL: ``pipeline.run_location``) the same order holds
+and each chunk, marker, failure record and metadata file is one object, written by one upload,
+which is atomic (readers see the whole object or none; there is no rename). What differs:
+creating the store is not one rename, so it is complete only once the group's attributes
+name the store format, written last; a store without them is created again. Clearing a
+stage deletes its markers one by one, not all at once; the driver clears with no worker
+running, and a clear interrupted half-way leaves fewer markers, never a stale one, since the
+fingerprints are recorded after it.
 Which stages and per-view arrays a store has, their keys and fingerprints, and what a
 restart clears come from the stage registry it is opened with (``pipeline.stages``: this
 module imports only its types). Workers open the store from its path (``RunStore`` pickles as
 its path and registry); only the driver creates the store, changes its attributes or calls
-``restart_from`` / ``clear``, with no worker running. Only local paths are supported.
+``restart_from`` / ``clear``, with no worker running.
 """
 
 from __future__ import annotations
@@ -27,7 +36,6 @@ from __future__ import annotations
 import json
 import os
 import re
-import shutil
 import socket
 import time
 import traceback
@@ -39,10 +47,12 @@ import numpy as np
 import zarr
 from zarr.codecs import Crc32cCodec, ZstdCodec
 
-from pipeline.io.atomic import atomic_folder, remove_folder, write_text_atomic
+from pipeline.io.atomic import atomic_folder
+from pipeline.run_location import RunLocation, run_location
 from pipeline.stages.spec import ArraySpec, Registry
 
 STORE_FORMAT = 1
+ZARR_NAME = "store.zarr"
 _KEY = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 
 
@@ -76,10 +86,9 @@ def _now_utc() -> str:
     return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
 
 
-def _write_json_atomic(path: Path, data: dict) -> None:
-    """Write ``data`` to ``path`` through a temporary file in the same folder and a rename."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(path, json.dumps(data, indent=1, sort_keys=True))
+def _write_json(location: RunLocation, name: str, data: dict) -> None:
+    """Write ``data`` to ``name`` whole (a temporary file and a rename, or one upload)."""
+    location.write_text(name, json.dumps(data, indent=1, sort_keys=True))
 
 
 def _json_ready(config: dict, what: str) -> dict:
@@ -110,7 +119,9 @@ class RunStore:
     """
 
     def __init__(self, path: str | Path, registry: Registry):
-        self.path = Path(path)
+        self.location = run_location(path)
+        self.path = self.location.local_path() if self.location.is_local else self.location.url
+        """The run folder: a Path, or the URL of one on object storage."""
         self.registry = registry
         self._group = None
         self._arrays: dict = {}
@@ -131,8 +142,15 @@ class RunStore:
         return f"RunStore({str(self.path)!r})"
 
     @property
-    def zarr_path(self) -> Path:
-        return self.path / "store.zarr"
+    def zarr_path(self) -> Path | str:
+        """The zarr group: a Path, or a URL on object storage."""
+        if self.location.is_local:
+            return self.path / ZARR_NAME
+        return self.location.display(ZARR_NAME)
+
+    def _exists(self) -> bool:
+        """Whether the store was created (its group's metadata written)."""
+        return self.location.exists(f"{ZARR_NAME}/zarr.json")
 
     # --- creation and opening -------------------------------------------------------------
     @classmethod
@@ -152,7 +170,7 @@ class RunStore:
         if restart_from is not None:
             registry[restart_from]
         store = cls(path, registry)
-        if not (store.zarr_path / "zarr.json").exists():
+        if not store._complete():
             store._create(num_views, height, width, fingerprints, config)
             return store
         store._check_layout(num_views, height, width)
@@ -177,31 +195,53 @@ class RunStore:
         for name, n in (("num_views", num_views), ("height", height), ("width", width)):
             if int(n) != n or n < 1:
                 raise ValueError(f"run store: {name} must be a positive integer, got {n!r}")
-        self.path.mkdir(parents=True, exist_ok=True)
         for stale in ("done", "failures"):  # markers of a store that was deleted
-            shutil.rmtree(self.path / stale, ignore_errors=True)
+            self.location.remove_folder(stale)
         attrs = {"d2hc_run_store": STORE_FORMAT, "num_views": int(num_views), "height": int(height),
                  "width": int(width), "config": config,
                  "stages": {s.name: {n: fingerprints[n] for n in s.fingerprints}
                             for s in self.registry}}
+        if not self.location.is_local:   # no rename: the format attribute goes last
+            self.location.remove_folder(ZARR_NAME)
+            group = zarr.open_group(self.location.zarr_store(ZARR_NAME), mode="w", zarr_format=3,
+                                    attributes={k: v for k, v in attrs.items()
+                                                if k != "d2hc_run_store"})
+            self._create_arrays(group, num_views, height, width)
+            group.attrs.update({"d2hc_run_store": STORE_FORMAT})
+            return
+        self.path.mkdir(parents=True, exist_ok=True)
         try:
             with atomic_folder(self.zarr_path, replace=False) as tmp:
                 group = zarr.open_group(tmp, mode="w-", zarr_format=3, attributes=attrs)
-                for spec in self.registry.arrays:
-                    item = (int(height), int(width)) if spec.item_shape is None else spec.item_shape
-                    group.create_array(spec.name, shape=(int(num_views), *item), chunks=(1, *item),
-                                       dtype=spec.dtype, fill_value=spec.fill_value,
-                                       compressors=[ZstdCodec(level=3), Crc32cCodec()],
-                                       attributes={"stage": spec.stage})
+                self._create_arrays(group, num_views, height, width)
         except FileExistsError:  # another driver created it first
-            if not (self.zarr_path / "zarr.json").exists():
+            if not self._exists():
                 raise
+
+    def _create_arrays(self, group, num_views, height, width) -> None:
+        for spec in self.registry.arrays:
+            item = (int(height), int(width)) if spec.item_shape is None else spec.item_shape
+            group.create_array(spec.name, shape=(int(num_views), *item), chunks=(1, *item),
+                               dtype=spec.dtype, fill_value=spec.fill_value,
+                               compressors=[ZstdCodec(level=3), Crc32cCodec()],
+                               attributes={"stage": spec.stage})
+
+    def _complete(self) -> bool:
+        """Whether the store exists whole: locally its metadata (created by one rename), on
+        object storage its metadata naming the store format (written last)."""
+        if not self._exists():
+            return False
+        if self.location.is_local:
+            return True
+        data = json.loads(self.location.read_bytes(f"{ZARR_NAME}/zarr.json"))
+        return "d2hc_run_store" in data.get("attributes", {})
 
     def _open_group(self):
         if self._group is None:
-            if not (self.zarr_path / "zarr.json").exists():
+            if not self._exists():
                 raise FileNotFoundError(f"no run store at {self.zarr_path}")
-            group = zarr.open_group(self.zarr_path, mode="r+", zarr_format=3)
+            group = zarr.open_group(self.location.zarr_store(ZARR_NAME), mode="r+",
+                                    zarr_format=3)
             if group.attrs.get("d2hc_run_store") != STORE_FORMAT:
                 raise ValueError(f"{self.zarr_path} is not a d2hc run store (format {STORE_FORMAT})")
             self._group = group
@@ -310,7 +350,7 @@ class RunStore:
         for name in stages:
             self._stage(name)
             for kind in ("done", "failures"):
-                remove_folder(self.path / kind / name)
+                self.location.remove_folder(f"{kind}/{name}")
 
     # --- keys and markers -------------------------------------------------------------------
     def _key_file(self, stage: str, key) -> str:
@@ -329,8 +369,9 @@ class RunStore:
     def _parse_key(self, stage: str, name: str):
         return int(name) if self._stage(stage).keyed_by == "view" else name
 
-    def _marker(self, kind: str, stage: str, key) -> Path:
-        return self.path / kind / stage / f"{self._key_file(stage, key)}.json"
+    def _marker(self, kind: str, stage: str, key) -> str:
+        """The marker's name in the run folder."""
+        return f"{kind}/{stage}/{self._key_file(stage, key)}.json"
 
     def is_done(self, stage: str, key, verify: bool = False) -> bool:
         """True when ``key`` of ``stage`` is marked done.
@@ -339,10 +380,10 @@ class RunStore:
         chunk removes the marker and returns False, so the view is redone.
         """
         marker = self._marker("done", stage, key)
-        if not marker.exists():
+        if not self.location.exists(marker):
             return False
         if verify and self._stage(stage).keyed_by == "view" and self.damaged_arrays(stage, key):
-            marker.unlink(missing_ok=True)
+            self.location.remove(marker)
             return False
         return True
 
@@ -352,20 +393,21 @@ class RunStore:
         record = {"stage": stage, "key": key if isinstance(key, str) else int(key),
                   "time_utc": _now_utc(), "host": socket.gethostname(), "pid": os.getpid(),
                   **(info or {})}
-        _write_json_atomic(marker, _json_ready(record, f"done marker {marker}"))
-        self._marker("failures", stage, key).unlink(missing_ok=True)
+        _write_json(self.location, marker,
+                    _json_ready(record, f"done marker {self.location.display(marker)}"))
+        self.location.remove(self._marker("failures", stage, key))
 
     def done_record(self, stage: str, key) -> dict | None:
         """The JSON of ``key``'s done marker (with the ``info`` given to ``mark_done``), or None."""
         try:
-            return json.loads(self._marker("done", stage, key).read_text())
+            return json.loads(self.location.read_bytes(self._marker("done", stage, key)))
         except FileNotFoundError:
             return None
 
     def forget(self, stage: str, key) -> None:
         """Drop ``key``'s done marker and failure record, so it is redone (driver only)."""
-        self._marker("done", stage, key).unlink(missing_ok=True)
-        self._marker("failures", stage, key).unlink(missing_ok=True)
+        self.location.remove(self._marker("done", stage, key))
+        self.location.remove(self._marker("failures", stage, key))
 
     def mark_failed(self, stage: str, key, error: BaseException | str,
                     label: str | None = None) -> None:
@@ -375,18 +417,16 @@ class RunStore:
             trace = "".join(traceback.format_exception(error))
         else:
             message, trace = str(error), None
-        self._marker("done", stage, key).unlink(missing_ok=True)
-        _write_json_atomic(self._marker("failures", stage, key), {
+        self.location.remove(self._marker("done", stage, key))
+        _write_json(self.location, self._marker("failures", stage, key), {
             "stage": stage, "key": key if isinstance(key, str) else int(key), "label": label,
             "error": message, "traceback": trace, "time_utc": _now_utc(),
             "host": socket.gethostname(), "pid": os.getpid()})
 
     def _listed(self, kind: str, stage: str) -> list:
-        folder = self.path / kind / self._stage(stage).name
-        if not folder.is_dir():
-            return []
-        names = [e.name[:-5] for e in os.scandir(folder)
-                 if e.name.endswith(".json") and not e.name.startswith(".")]
+        folder = f"{kind}/{self._stage(stage).name}"
+        names = [n[:-5] for n in self.location.list(folder)
+                 if n.endswith(".json") and not n.startswith(".")]
         return sorted(self._parse_key(stage, n) for n in names)
 
     def done_keys(self, stage: str) -> list:
@@ -415,13 +455,14 @@ class RunStore:
             for key in self._listed("failures", name):
                 path = self._marker("failures", name, key)
                 try:
-                    data = json.loads(path.read_text())
+                    data = json.loads(self.location.read_bytes(path))
                     out.append(FailureRecord(name, key, data.get("label"), data["error"],
                                              data.get("traceback"), data["time_utc"],
                                              data["host"], int(data["pid"])))
                 except (OSError, ValueError, KeyError) as exc:
                     out.append(FailureRecord(name, key, None,
-                                             f"unreadable failure record {path}: {exc}",
+                                             f"unreadable failure record "
+                                             f"{self.location.display(path)}: {exc}",
                                              None, "", "", -1))
         return out
 
@@ -450,15 +491,20 @@ class RunStore:
                 raise ValueError(f"write_view({stage}, view {view}): {name} must be {spec.dtype} "
                                  f"of shape {item}, got {value.dtype} of shape {value.shape}")
             ready[name] = value.astype(spec.dtype, copy=False)
-        self._marker("done", stage, view).unlink(missing_ok=True)
+        self.location.remove(self._marker("done", stage, view))
         for name, value in ready.items():
             self._array(name)[int(view)] = value
         self.mark_done(stage, view, info)
 
-    def _chunk_path(self, name: str, view: int) -> Path:
+    def _chunk_name(self, name: str, view: int) -> str:
+        """The chunk of ``view`` of array ``name``, relative to the run folder."""
         array = self._array(name)
         coords = (int(view),) + (0,) * (array.ndim - 1)
-        return self.zarr_path / name / array.metadata.encode_chunk_key(coords)
+        return f"{ZARR_NAME}/{name}/{array.metadata.encode_chunk_key(coords)}"
+
+    def _chunk_path(self, name: str, view: int) -> Path:
+        """The chunk's file, in a local run folder."""
+        return self.location.local_path(self._chunk_name(name, view))
 
     def read(self, name: str, view: int) -> np.ndarray:
         """One view of array ``name``; CorruptChunkError when its chunk is missing or damaged."""
@@ -467,8 +513,9 @@ class RunStore:
                              f"{[a.name for a in self.registry.arrays]}")
         if not 0 <= view < self.shape[0]:
             raise IndexError(f"read({name}): view {view} out of range 0..{self.shape[0] - 1}")
-        path = self._chunk_path(name, view)
-        if not path.exists():
+        chunk = self._chunk_name(name, view)
+        path = self.location.display(chunk)
+        if not self.location.exists(chunk):
             raise CorruptChunkError(f"{name} of view {view}: no chunk at {path} "
                                     f"(not written yet, or lost)", name, int(view), "missing")
         try:

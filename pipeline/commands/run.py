@@ -13,9 +13,11 @@ from __future__ import annotations
 import argparse
 import contextlib
 import logging
+import os
 import signal
 import sys
 
+from pipeline.run_location import join
 from pipeline.runner.driver import EXIT_INCOMPLETE, RunSummary, run_pipeline
 from pipeline.runner.execute import Terminated
 from pipeline.stages.registry import REGISTRY
@@ -80,10 +82,10 @@ def format_summary(summary: RunSummary) -> str:
         lines.append(f"  {s.stage:<7}{f'{s.done}/{total}':>12}{s.failed:>8}{s.computed:>10}"
                      f"{s.skipped:>9}{s.wall_s:>9.1f}{s.task_s:>9.1f}")
     out = summary.out
-    products = [p.name for p in summary.products]
+    products = [os.path.basename(p) for p in summary.products]
     lines.append(f"  products in {out}: {', '.join(products) or '(none yet)'}")
-    lines.append(f"  also: tiles {out / 'tiles'}; maps {out / 'store.zarr'}; "
-                 f"config {out / 'config.yaml'}")
+    lines.append(f"  also: tiles {join(out, 'tiles')}; maps {join(out, 'store.zarr')}; "
+                 f"config {join(out, 'config.yaml')}")
     if summary.complete:
         lines.append("  complete")
     else:
@@ -142,7 +144,8 @@ def register(subparsers) -> None:
         "run", help="reconstruct a scene end to end on a Dask cluster (resumable)",
         description=__doc__.split("\n\n")[0], epilog=EPILOG)
     parser.add_argument("scene", help="scene folder (BlendedMVS, MVSNet/Tanks or COLMAP layout)")
-    parser.add_argument("out", help="run folder (created; an existing one is continued)")
+    parser.add_argument("out", help="run folder (created; an existing one is continued): a "
+                        "local path or s3://BUCKET/PREFIX (the s3 extra)")
     parser.add_argument("--config", metavar="FILE",
                         help="run config YAML (defaults: configs/pipeline_default.yaml)")
     parser.add_argument("--set", action="append", metavar="KEY=VALUE",

@@ -25,7 +25,7 @@ def run(args: argparse.Namespace) -> int:
 def register(subparsers) -> None:
     parser = subparsers.add_parser("status", help="progress and failures of a d2hc run folder",
                                    description=__doc__.split("\n\n")[0])
-    parser.add_argument("out", help="run folder of `d2hc run`")
+    parser.add_argument("out", help="run folder of `d2hc run` (a path or s3://BUCKET/PREFIX)")
     parser.add_argument("--max-failures", type=int, default=20, metavar="N",
                         help="list at most N failed keys (default 20)")
     parser.set_defaults(func=run)

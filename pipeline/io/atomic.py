@@ -108,6 +108,11 @@ def write_arrays_atomic(path: str | os.PathLike, array=None, **arrays) -> None:
     """Write one array as ``.npy`` (``array``) or several named ones as ``.npz`` (``arrays``),
     atomically. Serialised in memory first: ``np.save`` to a file hides a full disk in a short
     write."""
+    write_bytes_atomic(path, arrays_bytes(array, **arrays))
+
+
+def arrays_bytes(array=None, **arrays) -> bytes:
+    """One array as ``.npy`` contents (``array``), or several named ones as ``.npz``."""
     import numpy as np
 
     if (array is None) == (not arrays):
@@ -117,7 +122,7 @@ def write_arrays_atomic(path: str | os.PathLike, array=None, **arrays) -> None:
         np.save(buffer, array)
     else:
         np.savez(buffer, **arrays)
-    write_bytes_atomic(path, buffer.getvalue())
+    return buffer.getvalue()
 
 
 def _fsync_files(folder: Path) -> None:

@@ -40,9 +40,9 @@ from pipeline.fingerprint import config_fingerprint, file_fingerprint, scene_fin
 from pipeline.disk import (RunFolderError, check_run_folder, disk_error_message, folder_bytes,
                            is_disk_error, refuse_url, run_bytes_estimate, warn_if_short_of_space)
 from pipeline.georef import check_scene_in_crs
-from pipeline.io.atomic import write_text_atomic
-from pipeline.run_folder import (CONFIG_FILE, RUN_STATE_FILE, TASK_LOG_FILE, WORK_DIR,
-                                 driver_alive, read_run_state, read_tile_plan)
+from pipeline.run_folder import (CONFIG_FILE, RUN_STATE_FILE, TASK_LOG_FILE, driver_alive,
+                                 read_run_state, read_tile_plan, work_folder)
+from pipeline.run_location import RunLocation, run_location
 from pipeline.run_status import stage_totals
 from pipeline.runner import cluster as clusters
 from pipeline.runner.execute import (DependencyFailed, Outcome, Progress, SchedulerLost,
@@ -81,7 +81,8 @@ class StageStats:
 class RunSummary:
     """What ``run_pipeline`` returns and ``d2hc run`` prints."""
 
-    out: Path
+    out: Path | str
+    """The run folder (its URL on object storage; so are ``merged`` and ``products`` then)."""
     scene: Path
     num_views: int
     height: int
@@ -89,13 +90,13 @@ class RunSummary:
     stages: tuple[StageStats, ...]
     num_tiles: int
     num_points: int
-    merged: Path | None
+    merged: Path | str | None
     complete: bool
     elapsed_s: float
     scheduler: str
     failures: tuple[FailureRecord, ...] = ()
     reports: tuple[TaskReport, ...] = field(default=(), repr=False)
-    products: tuple[Path, ...] = ()
+    products: tuple[Path | str, ...] = ()
     """The product files the run folder holds: merged clouds, DSM, orthophoto, report."""
 
     @property
@@ -106,19 +107,19 @@ class RunSummary:
 
 # --- preparing the run folder -------------------------------------------------------------------
 
-def _write_run_state(out: Path, state: dict) -> None:
+def _write_run_state(out: RunLocation, state: dict) -> None:
     """``OUT/run.json``; on a full disk only logged (the error that filled it is the one to tell),
     and a state that is no longer "running" removes the old file (unlinking needs no space), so
     that it does not go on claiming the folder for this process."""
     try:
-        write_text_atomic(out / RUN_STATE_FILE, json.dumps(state, indent=1))
+        out.write_text(RUN_STATE_FILE, json.dumps(state, indent=1))
     except OSError as exc:
         if not is_disk_error(exc):
             raise
-        log.warning("could not write %s: %s", out / RUN_STATE_FILE, exc)
+        log.warning("could not write %s: %s", out.display(RUN_STATE_FILE), exc)
         if state.get("state") != "running":
             with contextlib.suppress(OSError):
-                (out / RUN_STATE_FILE).unlink()
+                out.remove(RUN_STATE_FILE)
 
 
 def scene_size(scene: Scene) -> tuple[int, int]:
@@ -205,21 +206,20 @@ def prepare_run(scene_path: str | os.PathLike, out: str | os.PathLike, config: R
     from pipeline.scene.readers import read_scene
 
     config = replace(config, model=resolve_estimator(config.model))
-    refuse_url(out)
-    out, scene_path = Path(out).resolve(), Path(scene_path).resolve()
-    check_run_folder(out)
+    location = _location(out)
+    out, scene_path = location.folder, Path(scene_path).resolve()
     if out == scene_path:
         raise RunFolderError(f"OUT {out} is the scene folder; expected a run folder of its own "
                              "(the run's store, tiles and products would mix with the inputs)")
-    state = read_run_state(out) if out.exists() else None
+    state = read_run_state(out) if not location.is_local or out.exists() else None
     if driver_alive(state):
         raise ValueError(f"{out} is in use by another d2hc run (pid {state['pid']}, started "
                          f"{state.get('started_utc')}); wait for it or stop it first")
     if restart_from is not None and restart_from not in registry:
         raise ValueError(f"--restart-from {restart_from!r}: stages are "
                          f"{', '.join(registry.names)}")
-    work_dir = out / WORK_DIR
-    created = not out.exists()
+    work_dir = work_folder(out)
+    created = location.is_local and not out.exists()
     try:   # a scene refused here leaves no folder behind (undistorting may have made one)
         scene = read_scene(scene_path, work_dir=work_dir, max_size=config.scene.max_size_px,
                            multiple=config.scene.size_multiple)
@@ -234,15 +234,16 @@ def prepare_run(scene_path: str | os.PathLike, out: str | os.PathLike, config: R
         if created:
             shutil.rmtree(out, ignore_errors=True)
         raise
-    warn_if_short_of_space(out, run_bytes_estimate(len(scene), height, width) - folder_bytes(out),
-                           log)
+    if location.is_local:
+        warn_if_short_of_space(out, run_bytes_estimate(len(scene), height, width)
+                               - folder_bytes(out), log)
     checkpoint = checkpoint_fingerprint(config)
     prints = fingerprints(scene, config, checkpoint, registry)
-    resumed = (out / "store.zarr" / "zarr.json").exists()
+    resumed = location.exists("store.zarr/zarr.json")
     store = RunStore.create_or_open(out, registry, len(scene), height, width, prints,
                                     to_dict(config), restart_from=restart_from)
-    write_text_atomic(out / CONFIG_FILE, "# resolved config of the last d2hc run in this folder\n"
-                       + config_yaml(config))
+    location.write_text(CONFIG_FILE, "# resolved config of the last d2hc run in this folder\n"
+                        + config_yaml(config))
     if log.isEnabledFor(logging.INFO) and len(store.done_keys("infer")) < len(scene):
         log.info("%s", estimate_line(config, scene))   # about a second of measuring
     cameras = np.stack([v.cam_from_world for v in scene.views])
@@ -268,16 +269,11 @@ class _Phases:
         self.reports: list[TaskReport] = []
         self.stats: dict[str, dict] = {}
         self.started = time.time()
+        self.task_log = _TaskLog(run_location(run.ctx.out))
 
     def _log_task(self, report: TaskReport) -> None:
-        """One line of ``OUT/tasks.jsonl`` per finished task (the report's timeline); a line
-        lost to a full disk is only logged."""
-        line = json.dumps({**asdict(report), "run_started_unix": self.started})
-        try:
-            with open(Path(self.run.ctx.out) / TASK_LOG_FILE, "a") as f:
-                f.write(line + "\n")
-        except OSError as exc:
-            log.warning("could not append to %s: %s", TASK_LOG_FILE, exc)
+        """One line of ``OUT/tasks.jsonl`` per finished task (the report's timeline)."""
+        self.task_log.add(json.dumps({**asdict(report), "run_started_unix": self.started}))
 
     @property
     def computed_anything(self) -> bool:
@@ -298,8 +294,11 @@ class _Phases:
                                        retries=self.run.ctx.config.cluster.task_retries)
         finally:
             bars.close()
-        for outcome in outcomes:
-            self._record(outcome)
+        try:
+            for outcome in outcomes:
+                self._record(outcome)
+        finally:
+            self.task_log.flush()
         for stage in {t.stage for t in tasks}:   # from the phase's start to the stage's last task
             last = max(o.finished for o in outcomes if o.task.stage == stage)
             self.stats[stage]["wall_s"] += last - started
@@ -327,6 +326,47 @@ class _Phases:
         for item in outcome.task.items:
             if not store.is_done(stage, item):
                 store.mark_failed(stage, item, message)
+
+
+class _TaskLog:
+    """``OUT/tasks.jsonl``: appended line by line in a local folder; on object storage, which has
+    no append, the whole file is uploaded again after each phase (``flush``). A line lost to a
+    full disk is only logged."""
+
+    def __init__(self, location: RunLocation):
+        self.location, self.lines = location, None
+
+    def add(self, line: str) -> None:
+        if not self.location.is_local:
+            if self.lines is None:   # the lines of earlier runs are kept
+                try:
+                    self.lines = [self.location.read_text(TASK_LOG_FILE)]
+                except FileNotFoundError:
+                    self.lines = []
+            self.lines.append(line + "\n")
+            return
+        try:
+            with open(self.location.local_path(TASK_LOG_FILE), "a") as f:
+                f.write(line + "\n")
+        except OSError as exc:
+            log.warning("could not append to %s: %s", TASK_LOG_FILE, exc)
+
+    def flush(self) -> None:
+        if self.lines is not None:
+            self.location.write_text(TASK_LOG_FILE, "".join(self.lines))
+
+
+def _location(out) -> RunLocation:
+    """The run folder ``out`` checked before anything is written: a local folder
+    (``pipeline.disk``), or a reachable bucket on object storage; ``RunFolderError`` (one
+    line) when it cannot be used."""
+    location = run_location(out)   # RunLocationError for a bad URL
+    if location.is_local:
+        refuse_url(out)
+        check_run_folder(Path(out).resolve())
+        return run_location(Path(out).resolve())
+    location.check_writable()
+    return location
 
 
 def _verify(phases: _Phases) -> None:
@@ -422,17 +462,24 @@ def summarize(run: PreparedRun, phases: _Phases | None, elapsed_s: float,
                                  s.get("skipped", 0), s.get("wall_s", 0.0), s.get("task_s", 0.0)))
     complete = all(s.total is not None and s.done == s.total for s in stages)
     merge_record = store.done_record("merge", "run") if store.is_done("merge", "run") else None
-    merge = ctx.config.merge
-    merged = merge.path(ctx.out, merge.formats[0]) if merge_record else None
-    products = [o.path for o in ctx.registry.outputs(ctx.out, to_dict(ctx.config))]
-    return RunSummary(out=Path(ctx.out), scene=Path(ctx.scene_path), num_views=num_views,
+    merge, location = ctx.config.merge, run_location(ctx.out)
+    merged = merge.path("", merge.formats[0]).name if merge_record else None
+    outputs = [str(o.path) for o in ctx.registry.outputs("", to_dict(ctx.config))]
+    products = [_in_folder(location, name) for name in outputs if location.exists(name)]
+    return RunSummary(out=location.folder, scene=Path(ctx.scene_path), num_views=num_views,
                       height=height, width=width, stages=tuple(stages),
                       num_tiles=0 if plan is None else len(plan.tiles),
                       num_points=int(merge_record["num_points"]) if merge_record else 0,
-                      merged=merged, complete=complete, elapsed_s=elapsed_s, scheduler=scheduler,
+                      merged=merged and _in_folder(location, merged), complete=complete,
+                      elapsed_s=elapsed_s, scheduler=scheduler,
                       failures=tuple(store.failures()),
                       reports=tuple(phases.reports) if phases else (),
-                      products=tuple(p for p in products if p.is_file()))
+                      products=tuple(products))
+
+
+def _in_folder(location: RunLocation, name: str) -> Path | str:
+    """File ``name`` of the run folder: a Path, or its URL on object storage."""
+    return location.local_path(name) if location.is_local else location.display(name)
 
 
 def run_pipeline(scene_path: str | os.PathLike, out: str | os.PathLike, config: RunConfig,
@@ -457,13 +504,15 @@ def run_pipeline(scene_path: str | os.PathLike, out: str | os.PathLike, config: 
             needed = run_bytes_estimate(*shape)
         except (OSError, ValueError):
             pass
+        if not run_location(out).is_local:
+            raise
         raise RunFolderError(disk_error_message(exc, Path(out).resolve(), needed)) from exc
 
 
 def _run_pipeline(scene_path, out, config, restart_from, client, progress, clock, started,
                   registry) -> RunSummary:
     run = prepare_run(scene_path, out, config, restart_from, registry)
-    out = Path(run.ctx.out)
+    out = run_location(run.ctx.out)
     state = {"state": "running", "pid": os.getpid(), "host": socket.gethostname(),
              "scene": run.ctx.scene_path, "started_unix": started,
              "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(started))}

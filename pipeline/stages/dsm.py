@@ -20,8 +20,9 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.io.geotiff import GSD_TAG, PERCENTILE_TAG
-from pipeline.run_folder import (DSM_FILE, DSM_FILLED, DSM_PREVIEW, RASTER_DIR, block_path,
-                                 raster_products, tile_path)
+from pipeline.run_folder import (DSM_FILE, DSM_FILLED, DSM_PREVIEW, RASTER_DIR, block_name,
+                                 raster_product_names, tile_name)
+from pipeline.run_location import run_location
 from pipeline.stages.rasters import (MOSAIC_KEY, block_offset, mosaic, preview, product_tags,
                                      raster_keys, raster_plan, save_array, save_block,
                                      tile_raster)
@@ -64,11 +65,12 @@ def task(ctx: RunContext, tile_id: str, *after) -> TaskReport:
         if sub is None:
             heights, counts = np.zeros((0, 0), np.float32), np.zeros((0, 0), np.int32)
         else:
-            points = read_ply(tile_path(ctx.out, tile_id)).points
+            with run_location(ctx.out).reading(tile_name(tile_id)) as ply:
+                points = read_ply(ply).points
             xyz = ctx.products.from_file(points)
             heights, counts = cell_heights(xyz[:, :2], xyz[:, 2], sub, ctx.config.dsm.percentile)
         row, col = block_offset(tile_plan.raster, sub)
-        save_block(block_path(ctx.out, "dsm", tile_id), heights=heights, counts=counts,
+        save_block(ctx.out, block_name("dsm", tile_id), heights=heights, counts=counts,
                    row=row, col=col)
         return {"cells": int(np.isfinite(heights).sum())}
 
@@ -87,15 +89,15 @@ def mosaic_task(ctx: RunContext, tile_ids: tuple[str, ...], *after) -> TaskRepor
         heights = mosaic(ctx, tile_plan.raster, "dsm", tile_ids,
                          {"heights": (np.nan, np.float32, ())})["heights"]
         filled = fill_holes(heights, ctx.config.dsm.fill_max_cells).astype(np.float32)
-        out = Path(ctx.out)
+        out = run_location(ctx.out)   # products written locally, uploaded to object storage
         tags = {**product_tags(ctx, "dsm"), PERCENTILE_TAG: str(ctx.config.dsm.percentile)}
         if tile_plan.gsd_m is not None:
             tags[GSD_TAG] = repr(tile_plan.gsd_m)
-        write_cog(out / DSM_FILE, np.where(np.isfinite(filled), filled, DSM_NODATA)
+        out.write_with(DSM_FILE, write_cog, np.where(np.isfinite(filled), filled, DSM_NODATA)
                   .astype(np.float32), tile_plan.raster, ctx.products.crs_wkt,
                   nodata=DSM_NODATA, tags=tags)
-        write_png(out / DSM_PREVIEW, preview(hillshade(filled, tile_plan.raster.cell_m)))
-        save_array(out / RASTER_DIR / DSM_FILLED, filled)
+        out.write_with(DSM_PREVIEW, write_png, preview(hillshade(filled, tile_plan.raster.cell_m)))
+        save_array(ctx.out, f"{RASTER_DIR}/{DSM_FILLED}", filled)
         finite = np.isfinite(filled)
         return {"cells": int(finite.sum()), "filled_cells": int(finite.sum()
                                                                 - np.isfinite(heights).sum()),
@@ -107,10 +109,9 @@ def mosaic_task(ctx: RunContext, tile_ids: tuple[str, ...], *after) -> TaskRepor
 
 def verify(run: PlanContext) -> list[Task]:
     """Forget the mosaic when one of its files is missing."""
-    products = raster_products(run.ctx.out, "dsm")
-    if run.store.is_done("dsm", MOSAIC_KEY) and not all(p.is_file() for p in products):
-        log.warning("the dsm products %s are missing; they are made again",
-                    ", ".join(p.name for p in products))
+    products, out = raster_product_names("dsm"), run_location(run.ctx.out)
+    if run.store.is_done("dsm", MOSAIC_KEY) and not all(out.exists(p) for p in products):
+        log.warning("the dsm products %s are missing; they are made again", ", ".join(products))
         run.store.forget("dsm", MOSAIC_KEY)
     return []
 

@@ -22,8 +22,8 @@ from fusion.backproject import view_points
 from fusion.consistency import FilterResult
 from fusion.tile_cloud import TileAssembler, TileCloud
 from pipeline.disk import is_disk_error
-from pipeline.io.atomic import write_arrays_atomic
-from pipeline.run_folder import TILE_DIR, tile_keys_path, tile_path
+from pipeline.run_folder import TILE_DIR, tile_keys_name, tile_name
+from pipeline.run_location import run_location
 from pipeline.stages.records import PlanContext, RunContext, Task, TaskReport, task_key
 from pipeline.stages.spec import Output, Stage
 from pipeline.stages.worker import task_report, worker_scene
@@ -113,7 +113,7 @@ def task(ctx: RunContext, tiles: tuple, grid: dict, *after) -> TaskReport:
     from pipeline.io.ply import write_ply
 
     started, clock = time.time(), time.perf_counter()
-    store = ctx.store()
+    store, location = ctx.store(), run_location(ctx.out)
     skipped = tuple(t[1] for t in tiles if store.is_done("fuse", t[1]))
     todo = [t for t in tiles if t[1] not in skipped]
     key = f"fuse-{tiles[0][1]}"
@@ -132,10 +132,9 @@ def task(ctx: RunContext, tiles: tuple, grid: dict, *after) -> TaskReport:
             if tile_id in errors:
                 raise errors[tile_id]
             cloud = clouds[tile_id]
-            path = tile_path(ctx.out, tile_id)
-            path.parent.mkdir(exist_ok=True)
-            write_arrays_atomic(tile_keys_path(ctx.out, tile_id), cloud.keys)
-            write_ply(path, ply_cloud(ctx, cloud))
+            location.write_arrays(tile_keys_name(tile_id), cloud.keys)
+            with location.writing(tile_name(tile_id)) as path:
+                write_ply(path, ply_cloud(ctx, cloud))
             store.mark_done("fuse", tile_id, {"num_points": len(cloud), "num_views": len(views)})
             computed.append(tile_id)
             points += len(cloud)
@@ -154,13 +153,14 @@ def verify(run: PlanContext) -> list[Task]:
     marker."""
     from pipeline.io.ply_merge import read_ply_header
 
-    store = run.store
+    store, location = run.store, run_location(run.ctx.out)
     for tile_id in store.done_keys("fuse"):
         count = (store.done_record("fuse", tile_id) or {}).get("num_points")
         try:
-            ok = (read_ply_header(tile_path(run.ctx.out, tile_id)).count == count
-                  and np.load(tile_keys_path(run.ctx.out, tile_id), mmap_mode="r").shape
-                  == (count,))
+            with location.reading(tile_name(tile_id)) as ply, \
+                    location.reading(tile_keys_name(tile_id)) as keys:
+                ok = (read_ply_header(ply).count == count
+                      and np.load(keys, mmap_mode="r").shape == (count,))
         except (OSError, ValueError):
             ok = False
         if not ok:

@@ -9,6 +9,7 @@ again.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import time
 
@@ -16,7 +17,8 @@ import numpy as np
 
 from fusion.tile_cloud import TileCloud
 from pipeline.disk import is_disk_error
-from pipeline.run_folder import tile_keys_path, tile_path
+from pipeline.run_folder import tile_keys_name, tile_name
+from pipeline.run_location import run_location
 from pipeline.stages.fuse import ply_cloud
 from pipeline.stages.records import PlanContext, RunContext, Task, TaskReport, task_key
 from pipeline.stages.spec import Output, Stage
@@ -47,28 +49,37 @@ def task(ctx: RunContext, tile_ids: tuple[str, ...], *after) -> TaskReport:
     store = ctx.store()
     if store.is_done("merge", "run"):
         return task_report("merge", "merge", started, clock, skipped=("run",))
-    merge = ctx.config.merge
-    paths = merge.paths(ctx.out)
+    merge, location = ctx.config.merge, run_location(ctx.out)
+    names = {fmt: path.name for fmt, path in merge.paths("").items()}
     try:
-        if tile_ids:
-            keys = [np.load(tile_keys_path(ctx.out, t), mmap_mode="r") for t in tile_ids]
-            total = merge_ply_files([tile_path(ctx.out, t) for t in tile_ids], paths["ply"],
-                                    comment="d2hc merged cloud", keys=keys)
-        else:  # no view kept a point
-            fuse = ctx.config.fuse
-            write_ply(paths["ply"], ply_cloud(ctx, TileCloud.empty(fuse.colors, fuse.normals)))
-            total = 0
-        products = ctx.products
-        for fmt, path in paths.items():
-            if fmt != "ply":
-                ply_to_las(paths["ply"], path, to_product=products.from_file,
-                           crs_wkt=products.crs_wkt, frame_json=products.frame_json())
-        if "ply" not in merge.formats:
-            paths["ply"].unlink()
-        for fmt in {"laz", "las"} - set(merge.formats):     # of an earlier config
-            merge.path(ctx.out, fmt).unlink(missing_ok=True)
+        # the tiles are read from local copies and the clouds written to local files, which
+        # are uploaded as one object each at the end of the block (local folder: in place)
+        with contextlib.ExitStack() as files:
+            paths = {fmt: files.enter_context(location.writing(name))
+                     for fmt, name in names.items()}
+            if tile_ids:
+                keys = [np.load(files.enter_context(location.reading(tile_keys_name(t))),
+                                mmap_mode="r") for t in tile_ids]
+                tiles = [files.enter_context(location.reading(tile_name(t))) for t in tile_ids]
+                total = merge_ply_files(tiles, paths["ply"], comment="d2hc merged cloud",
+                                        keys=keys)
+            else:  # no view kept a point
+                fuse = ctx.config.fuse
+                write_ply(paths["ply"], ply_cloud(ctx, TileCloud.empty(fuse.colors,
+                                                                       fuse.normals)))
+                total = 0
+            products = ctx.products
+            for fmt, path in paths.items():
+                if fmt != "ply":
+                    ply_to_las(paths["ply"], path, to_product=products.from_file,
+                               crs_wkt=products.crs_wkt, frame_json=products.frame_json())
+            if "ply" not in merge.formats:
+                paths["ply"].unlink()
+        for fmt in {"ply", "laz", "las"} - set(merge.formats):     # of an earlier config
+            location.remove(merge.path("", fmt).name)
         store.mark_done("merge", "run", {"num_points": total, "num_tiles": len(tile_ids),
-                                         "files": {f: str(paths[f]) for f in merge.formats}})
+                                         "files": {f: location.display(names[f])
+                                                   for f in merge.formats}})
     except Exception as exc:
         if is_disk_error(exc):
             raise
@@ -92,16 +103,17 @@ def verify(run: PlanContext) -> list[Task]:
     store = run.store
     if not store.is_done("merge", "run"):
         return []
-    merge = run.ctx.config.merge
+    merge, location = run.ctx.config.merge, run_location(run.ctx.out)
     count = (store.done_record("merge", "run") or {}).get("num_points")
-    for path in (merge.path(run.ctx.out, fmt) for fmt in merge.formats):
+    for name in (merge.path("", fmt).name for fmt in merge.formats):
         try:
-            found = (read_ply_header(path).count if path.suffix == ".ply"
-                     else read_las_point_count(path))
+            with location.reading(name) as path:
+                found = (read_ply_header(path).count if path.suffix == ".ply"
+                         else read_las_point_count(path))
         except (OSError, ValueError):
             found = None
         if found != count:
-            log.warning("%s is missing or damaged; it is merged again", path)
+            log.warning("%s is missing or damaged; it is merged again", location.display(name))
             store.forget("merge", "run")
             break
     return []

@@ -23,10 +23,11 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.run_folder import (COVERAGE, DSM_FILLED, ORTHO_FILE, ORTHO_GAINS, ORTHO_PREVIEW,
-                                 RASTER_DIR, TilePlan, block_path, raster_products)
-from pipeline.stages.rasters import (MOSAIC_KEY, block_offset, mosaic, preview, product_tags,
-                                     raster_keys, raster_plan, save_array, save_block,
-                                     tile_raster)
+                                 RASTER_DIR, TilePlan, block_name, raster_product_names)
+from pipeline.run_location import run_location
+from pipeline.stages.rasters import (MOSAIC_KEY, block_offset, load_array, mosaic, preview,
+                                     product_tags, raster_keys, raster_plan, save_array,
+                                     save_block, tile_raster)
 from pipeline.stages.records import PlanContext, RunContext, Task, TaskReport, task_key
 from pipeline.stages.spec import Output, Stage
 from pipeline.stages.worker import run_keyed, worker_scene
@@ -98,14 +99,14 @@ def gains_task(ctx: RunContext, views: tuple[int, ...], *after) -> TaskReport:
             raster = raster_plan(ctx).raster
             stride = max(1, int(np.ceil(np.sqrt(raster.width * raster.height
                                                 / config.exposure_sample_cells))))
-            dsm = np.load(Path(ctx.out) / RASTER_DIR / DSM_FILLED, mmap_mode="r")
+            dsm = load_array(ctx.out, f"{RASTER_DIR}/{DSM_FILLED}")
             _, points = _cell_points(ctx, np.asarray(dsm[::stride, ::stride], np.float64),
                                      raster.centres()[::stride, ::stride])
             scene = worker_scene(ctx)
             up = ctx.products.ground.up_world
             gains[list(views)] = estimate_view_gains(
                 points, (_camera(store, scene, v) for v in views), up, config)
-        save_array(Path(ctx.out) / RASTER_DIR / ORTHO_GAINS, gains)
+        save_array(ctx.out, f"{RASTER_DIR}/{ORTHO_GAINS}", gains)
         return {"views": len(views)}
 
     return run_keyed("ortho", GAINS_KEY, ctx, work)
@@ -138,18 +139,18 @@ def task(ctx: RunContext, tile_id: str, views: tuple[int, ...], *after) -> TaskR
         if sub is None:
             rgba, seen = np.zeros((0, 0, 4), np.uint8), np.zeros((0, 0), np.uint16)
         else:
-            dsm = np.load(Path(ctx.out) / RASTER_DIR / DSM_FILLED, mmap_mode="r")
+            dsm = load_array(ctx.out, f"{RASTER_DIR}/{DSM_FILLED}")
             heights = np.asarray(dsm[row:row + sub.height, col:col + sub.width], np.float64)
             valid, points = _cell_points(ctx, heights, sub.centres())
             scene = worker_scene(ctx)
-            gains = np.load(Path(ctx.out) / RASTER_DIR / ORTHO_GAINS)
+            gains = load_array(ctx.out, f"{RASTER_DIR}/{ORTHO_GAINS}")
             up = ctx.products.ground.up_world
             result = ortho_colors(points, [_camera(store, scene, v) for v in views], up,
                                   ctx.config.ortho, view_gain=gains[list(views)])
             rgba = np.zeros((sub.height, sub.width, 4), np.uint8)
             seen = np.zeros((sub.height, sub.width), np.uint16)
             rgba[valid], seen[valid] = result.rgba, result.num_views
-        save_block(block_path(ctx.out, "ortho", tile_id), rgba=rgba, num_views=seen,
+        save_block(ctx.out, block_name("ortho", tile_id), rgba=rgba, num_views=seen,
                    row=row, col=col)
         return {"cells": int((rgba[..., 3] > 0).sum())}
 
@@ -166,11 +167,11 @@ def mosaic_task(ctx: RunContext, tile_ids: tuple[str, ...], *after) -> TaskRepor
         tile_plan = raster_plan(ctx)
         pasted = mosaic(ctx, tile_plan.raster, "ortho", tile_ids,
                         {"rgba": (0, np.uint8, (4,)), "num_views": (0, np.uint16, ())})
-        out = Path(ctx.out)
-        write_cog(out / ORTHO_FILE, np.moveaxis(pasted["rgba"], -1, 0), tile_plan.raster,
+        out = run_location(ctx.out)   # products written locally, uploaded to object storage
+        out.write_with(ORTHO_FILE, write_cog, np.moveaxis(pasted["rgba"], -1, 0), tile_plan.raster,
                   ctx.products.crs_wkt, tags=product_tags(ctx, "ortho"))
-        write_png(out / ORTHO_PREVIEW, preview(pasted["rgba"]))
-        save_array(out / RASTER_DIR / COVERAGE, pasted["num_views"])
+        out.write_with(ORTHO_PREVIEW, write_png, preview(pasted["rgba"]))
+        save_array(ctx.out, f"{RASTER_DIR}/{COVERAGE}", pasted["num_views"])
         return {"cells": int((pasted["rgba"][..., 3] > 0).sum())}
 
     return run_keyed("ortho", MOSAIC_KEY, ctx, work)
@@ -178,14 +179,13 @@ def mosaic_task(ctx: RunContext, tile_ids: tuple[str, ...], *after) -> TaskRepor
 
 def verify(run: PlanContext) -> list[Task]:
     """Missing gains redo the whole stage; a mosaic whose files are missing is redone."""
-    store, out = run.store, Path(run.ctx.out)
-    if store.is_done("ortho", GAINS_KEY) and not (out / RASTER_DIR / ORTHO_GAINS).is_file():
+    store, out = run.store, run_location(run.ctx.out)
+    if store.is_done("ortho", GAINS_KEY) and not out.exists(f"{RASTER_DIR}/{ORTHO_GAINS}"):
         log.warning("the orthophoto's exposure gains are missing; the orthophoto is made again")
         store.clear(["ortho"])
-    products = raster_products(out, "ortho")
-    if store.is_done("ortho", MOSAIC_KEY) and not all(p.is_file() for p in products):
-        log.warning("the ortho products %s are missing; they are made again",
-                    ", ".join(p.name for p in products))
+    products = raster_product_names("ortho")
+    if store.is_done("ortho", MOSAIC_KEY) and not all(out.exists(p) for p in products):
+        log.warning("the ortho products %s are missing; they are made again", ", ".join(products))
         store.forget("ortho", MOSAIC_KEY)
     return []
 

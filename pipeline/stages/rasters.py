@@ -9,13 +9,13 @@ is the tiles' blocks pasted side by side, with no seam and no cell twice. Blocks
 
 from __future__ import annotations
 
-from pathlib import Path
+import io
 
 import numpy as np
 
-from pipeline.io.atomic import write_arrays_atomic
 from pipeline.io.geotiff import PRODUCT_FRAME_TAG, PRODUCT_TAG
-from pipeline.run_folder import TilePlan, block_path, read_tile_plan
+from pipeline.run_folder import TilePlan, block_name, read_tile_plan
+from pipeline.run_location import run_location
 from pipeline.stages.records import RunContext
 from tiling.raster import RasterGrid
 
@@ -48,14 +48,22 @@ def raster_keys(num_views: int, plan: TilePlan | None, extra: int) -> int | None
     return tiles and tiles + extra
 
 
-def save_block(path: Path, **arrays) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    write_arrays_atomic(path, **arrays)
+def save_block(out: str, name: str, **arrays) -> None:
+    """Write ``name`` (relative to the run folder ``out``) as ``.npz`` of ``arrays``, whole."""
+    run_location(out).write_arrays(name, **arrays)
 
 
-def save_array(path: Path, array: np.ndarray) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    write_arrays_atomic(path, array)
+def save_array(out: str, name: str, array: np.ndarray) -> None:
+    run_location(out).write_arrays(name, array)
+
+
+def load_array(out: str, name: str) -> np.ndarray:
+    """The ``.npy`` array ``name`` of the run folder ``out``: memory-mapped when local, read
+    whole from object storage."""
+    location = run_location(out)
+    if location.is_local:
+        return np.load(location.local_path(name), mmap_mode="r")
+    return np.load(io.BytesIO(location.read_bytes(name)))
 
 
 def block_offset(raster: RasterGrid, sub: RasterGrid | None) -> tuple[int, int]:
@@ -74,7 +82,8 @@ def mosaic(ctx: RunContext, raster: RasterGrid, stage: str, tile_ids, fields: di
     out = {name: np.full((raster.height, raster.width, *shape), fill, dtype)
            for name, (fill, dtype, shape) in fields.items()}
     for tile_id in tile_ids:
-        with np.load(block_path(ctx.out, stage, tile_id)) as block:
+        saved = io.BytesIO(run_location(ctx.out).read_bytes(block_name(stage, tile_id)))
+        with np.load(saved) as block:
             row, col = int(block["row"]), int(block["col"])
             for name in fields:
                 data = block[name]

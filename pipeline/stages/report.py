@@ -7,12 +7,16 @@ Key: "run"; downstream of every other stage. No fingerprint.
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 from pipeline.run_folder import REPORT_FILE, REPORT_FILES_DIR
+from pipeline.run_location import run_location
 from pipeline.stages.records import PlanContext, RunContext, Task, TaskReport, task_key
 from pipeline.stages.spec import Output, Stage
 from pipeline.stages.worker import run_keyed
+
+log = logging.getLogger("pipeline.stages")
 
 
 def plan(run: PlanContext) -> list[Task]:
@@ -24,9 +28,14 @@ def plan(run: PlanContext) -> list[Task]:
 
 
 def task(ctx: RunContext, *after) -> TaskReport:
-    """``OUT/report.html`` (``pipeline.report``)."""
+    """``OUT/report.html`` (``pipeline.report``); none for a run folder on object storage (the
+    report reads a local folder: ``d2hc report`` on a local copy of it)."""
     from pipeline.report import write_report
 
+    if not run_location(ctx.out).is_local:
+        log.warning("no report for %s: the report is written for local run folders only (copy "
+                    "the folder, then d2hc report COPY)", ctx.out)
+        return run_keyed("report", "run", ctx, lambda store: {"path": None})
     return run_keyed("report", "run", ctx,
                      lambda store: {"path": str(write_report(ctx.out, ctx.registry))})
 

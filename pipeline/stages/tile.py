@@ -10,14 +10,14 @@ The plan is made of the views the filter holds: when they change, the stage is d
 from __future__ import annotations
 
 import logging
-import shutil
 import time
 from pathlib import Path
 
 import numpy as np
 
 from pipeline.run_folder import (RASTER_DIR, TILE_DIR, TILE_PLAN_FILE, TileEntry, TilePlan,
-                                 raster_products, read_tile_plan, write_tile_plan)
+                                 raster_product_names, read_tile_plan, write_tile_plan)
+from pipeline.run_location import run_location
 from pipeline.stages.records import PlanContext, RunContext, Task, TaskReport, task_key
 from pipeline.stages.spec import Output, Stage
 from pipeline.stages.worker import task_report, worker_scene
@@ -93,11 +93,12 @@ def task(ctx: RunContext, *after) -> TaskReport:
     tile_plan = make_tile_plan(ctx, store)
     write_tile_plan(ctx.out, tile_plan)
     keep = {f"{t.id}.ply" for t in tile_plan.tiles}
-    folder = Path(ctx.out) / TILE_DIR
-    folder.mkdir(exist_ok=True)
-    for stale in folder.iterdir():
-        if stale.name not in keep:
-            stale.unlink()
+    location = run_location(ctx.out)
+    if location.is_local:
+        location.local_path(TILE_DIR).mkdir(exist_ok=True)
+    for stale in location.list(TILE_DIR):
+        if stale not in keep:
+            location.remove(f"{TILE_DIR}/{stale}")
     remove_raster_products(ctx.out)   # made on an earlier plan's raster
     store.mark_done("tile", "run", {"num_tiles": len(tile_plan.tiles),
                                     "num_views": len(tile_plan.views),
@@ -109,10 +110,11 @@ def task(ctx: RunContext, *after) -> TaskReport:
 def remove_raster_products(out: str) -> None:
     """Delete ``OUT/rasters`` and the DSM, orthophoto and their previews (made on an earlier
     plan's raster)."""
-    shutil.rmtree(Path(out) / RASTER_DIR, ignore_errors=True)
+    location = run_location(out)
+    location.remove_folder(RASTER_DIR)
     for stage in ("dsm", "ortho"):
-        for path in raster_products(out, stage):
-            path.unlink(missing_ok=True)
+        for name in raster_product_names(stage):
+            location.remove(name)
 
 
 def _outputs(out: Path, config: dict) -> list[Output]:
