@@ -62,10 +62,10 @@ class RunLocation:
         if match is None:
             self.url = str(Path(text))
             return
-        scheme, rest = match.group(1).lower(), match.group(2).strip("/")
+        scheme, rest = match.group(1).lower(), match.group(2).rstrip("/")
         if scheme == "file":
             raise RunLocationError(f"OUT {text}: a file:// URL; give the path itself "
-                                   f"(/{rest})")
+                                   f"(/{rest.lstrip('/')})")
         if scheme not in OBJECT_STORES:
             raise RunLocationError(f"OUT {text}: a {scheme}:// URL; expected a local folder or "
                                    f"an object store URL ({', '.join(OBJECT_STORES)}: "
@@ -75,14 +75,13 @@ class RunLocation:
                                    "and a prefix for the run folder)")
         import fsspec
 
+        self.scheme, self.root = scheme, rest
         try:
-            # no listings cache: other processes add and remove markers all the time
-            self.fs = fsspec.filesystem(scheme, use_listings_cache=False)
+            self.fs = fsspec.filesystem(scheme, **self.storage_options)
         except (ImportError, ValueError) as exc:
             extra = " (pip install 'd2hc[s3]')" if scheme == "s3" else ""
             raise RunLocationError(f"OUT {text}: no file system for {scheme}:// URLs{extra}: "
                                    f"{exc}") from exc
-        self.scheme, self.root = scheme, rest
         self.url = f"{scheme}://{rest}"
 
     @property
@@ -94,6 +93,16 @@ class RunLocation:
 
     def __reduce__(self):
         return (run_location, (self.url,))
+
+    @property
+    def storage_options(self) -> dict:
+        """Options of the fsspec file system: no listings cache (other processes add and remove
+        markers all the time); for S3 whole-object GETs (s3fs otherwise asks an object's size
+        first, a second request for each small chunk or marker)."""
+        options = {"use_listings_cache": False}
+        if self.scheme == "s3":
+            options["max_concurrency"] = 1
+        return options
 
     @property
     def folder(self) -> Path | str:
@@ -118,6 +127,13 @@ class RunLocation:
         """True when the file ``name`` exists."""
         if self.is_local:
             return self.local_path(name).is_file()
+        if self.scheme == "s3":   # one HEAD request (isfile also lists a missing key's "folder")
+            bucket, _, key = self._key(name).partition("/")
+            try:
+                self.fs.call_s3("head_object", Bucket=bucket, Key=key)
+            except FileNotFoundError:
+                return False
+            return True
         return self.fs.isfile(self._key(name))
 
     def read_bytes(self, name: str) -> bytes:
@@ -219,9 +235,9 @@ class RunLocation:
         if self.is_local:
             remove_folder(self.local_path(folder))
             return
-        with contextlib.suppress(FileNotFoundError):
-            self.fs.rm(self._key(folder), recursive=True)
-        self.fs.invalidate_cache(self._key(folder))
+        found = self.fs.find(self._key(folder))   # one listing, then bulk deletes
+        if found:
+            self.fs.rm(found)
 
     # --- zarr --------------------------------------------------------------------------------
     def zarr_store(self, name: str):
@@ -231,8 +247,7 @@ class RunLocation:
             return self.local_path(name)
         from zarr.storage import FsspecStore
 
-        return FsspecStore.from_url(self.display(name),
-                                    storage_options={"use_listings_cache": False})
+        return FsspecStore.from_url(self.display(name), storage_options=self.storage_options)
 
     # --- checks ------------------------------------------------------------------------------
     def check_writable(self) -> None:

@@ -46,6 +46,7 @@ from typing import Literal
 import numpy as np
 import zarr
 from zarr.codecs import Crc32cCodec, ZstdCodec
+from zarr.storage import WrapperStore
 
 from pipeline.io.atomic import atomic_folder
 from pipeline.run_location import RunLocation, run_location
@@ -58,6 +59,22 @@ _KEY = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 
 class IncompatibleStoreError(ValueError):
     """The existing store was made for another scene shape or with other inputs."""
+
+
+class _MissingChunk(LookupError):
+    """A chunk that is not in the store (raised by ``_StrictChunks``)."""
+
+
+class _StrictChunks(WrapperStore):
+    """A zarr store that raises ``_MissingChunk`` for a missing chunk instead of answering
+    None (zarr then returns the fill value): on object storage this spares ``read`` a request
+    asking whether the chunk exists before getting it."""
+
+    async def get(self, key, prototype, byte_range=None):
+        value = await self._store.get(key, prototype, byte_range)
+        if value is None and not key.endswith("zarr.json"):
+            raise _MissingChunk(key)
+        return value
 
 
 class CorruptChunkError(RuntimeError):
@@ -204,8 +221,7 @@ class RunStore:
         if not self.location.is_local:   # no rename: the format attribute goes last
             self.location.remove_folder(ZARR_NAME)
             group = zarr.open_group(self.location.zarr_store(ZARR_NAME), mode="w", zarr_format=3,
-                                    attributes={k: v for k, v in attrs.items()
-                                                if k != "d2hc_run_store"})
+                                    attributes={**attrs, "d2hc_run_store": None})
             self._create_arrays(group, num_views, height, width)
             group.attrs.update({"d2hc_run_store": STORE_FORMAT})
             return
@@ -234,14 +250,16 @@ class RunStore:
         if self.location.is_local:
             return True
         data = json.loads(self.location.read_bytes(f"{ZARR_NAME}/zarr.json"))
-        return "d2hc_run_store" in data.get("attributes", {})
+        return data.get("attributes", {}).get("d2hc_run_store") is not None
 
     def _open_group(self):
         if self._group is None:
             if not self._exists():
                 raise FileNotFoundError(f"no run store at {self.zarr_path}")
-            group = zarr.open_group(self.location.zarr_store(ZARR_NAME), mode="r+",
-                                    zarr_format=3)
+            store = self.location.zarr_store(ZARR_NAME)
+            if not self.location.is_local:
+                store = _StrictChunks(store)
+            group = zarr.open_group(store, mode="r+", zarr_format=3)
             if group.attrs.get("d2hc_run_store") != STORE_FORMAT:
                 raise ValueError(f"{self.zarr_path} is not a d2hc run store (format {STORE_FORMAT})")
             self._group = group
@@ -515,11 +533,14 @@ class RunStore:
             raise IndexError(f"read({name}): view {view} out of range 0..{self.shape[0] - 1}")
         chunk = self._chunk_name(name, view)
         path = self.location.display(chunk)
-        if not self.location.exists(chunk):
-            raise CorruptChunkError(f"{name} of view {view}: no chunk at {path} "
-                                    f"(not written yet, or lost)", name, int(view), "missing")
+        missing = CorruptChunkError(f"{name} of view {view}: no chunk at {path} (not written "
+                                    f"yet, or lost)", name, int(view), "missing")
+        if self.location.is_local and not self.location.exists(chunk):
+            raise missing
         try:
             return self._array(name)[int(view)]
+        except _MissingChunk:   # on object storage (_StrictChunks)
+            raise missing from None
         except (ValueError, RuntimeError) as exc:  # crc32c mismatch, undecodable zstd frame
             raise CorruptChunkError(f"{name} of view {view}: chunk {path} is corrupt ({exc})",
                                     name, int(view), "corrupt") from exc

@@ -1,7 +1,8 @@
 """Arguments that would run and write products meaning something else than a user reads them as
 are refused up front: exit 2, one line, no traceback, nothing written.
 
-- a URL as OUT (``s3://bucket/run`` would become the local folder ``./s3:/bucket/run``);
+- a URL as OUT that is not object storage (``ftp://host/run`` would become the local folder
+  ``./ftp:/host/run``; ``s3://`` URLs are run folders: ``test_object_storage.py``);
 - ``scene.crs`` on a scene whose coordinates are not in that CRS (an SfM frame stamped with a
   UTM zone puts the survey thousands of kilometres away);
 - OUT that is the scene folder itself;
@@ -22,14 +23,14 @@ def _entries(folder):
     return sorted(p.name for p in folder.iterdir())
 
 
-@pytest.mark.parametrize("url", ["s3://bucket/run", "gs://bucket/prefix/run", "file:///tmp/run"])
+@pytest.mark.parametrize("url", ["ftp://host/run", "file:///tmp/run"])
 def test_a_url_as_out_is_refused_and_nothing_is_written(url, run_scene, tmp_path, monkeypatch,
                                                          capsys):
     monkeypatch.chdir(tmp_path)
     assert main(["run", str(run_scene[0]), url, *FAST]) == 2
     line = one_error_line(capsys)
     assert url in line and "URL" in line, line
-    assert _entries(tmp_path) == []                  # no ./s3:/bucket/run
+    assert _entries(tmp_path) == []                  # no ./ftp:/host/run
 
 
 def test_a_utm_zone_on_a_scene_in_its_own_frame_is_refused(run_scene, tmp_path, capsys):
