@@ -299,3 +299,15 @@ def run_location(out: str | os.PathLike) -> RunLocation:
         return out
     return _cached(os.fspath(out))
 
+
+
+@contextlib.contextmanager
+def fetched(path: str | os.PathLike) -> Iterator[Path]:
+    """A local path holding the file ``path``: itself, or for a URL (``s3://b/run/dsm.tif``) a
+    private downloaded copy removed after the block."""
+    if not is_url(path):
+        yield Path(path)
+        return
+    folder, _, name = os.fspath(path).rstrip("/").rpartition("/")
+    with run_location(folder).reading(name) as local:
+        yield local

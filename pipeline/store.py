@@ -18,12 +18,14 @@ fails to read; ``is_done(..., verify=True)`` then drops the marker so the view i
 
 On object storage (``OUT`` an ``s3://`` URL: ``pipeline.run_location``) the same order holds
 and each chunk, marker, failure record and metadata file is one object, written by one upload,
-which is atomic (readers see the whole object or none; there is no rename). What differs:
-creating the store is not one rename, so it is complete only once the group's attributes
-name the store format, written last; a store without them is created again. Clearing a
-stage deletes its markers one by one, not all at once; the driver clears with no worker
-running, and a clear interrupted half-way leaves fewer markers, never a stale one, since the
-fingerprints are recorded after it.
+which is atomic (readers see the whole object or none; there is no rename), and read-after-
+write consistent on S3 (a marker is seen by every reader once written; an S3-compatible store
+must give the same). What differs: creating the store is not one rename, so it is complete
+only once the group's attributes name the store format, written last; a store without them
+is created again. Clearing a stage deletes its markers in batches, not all at once; the
+driver clears with no worker running, and a clear interrupted half-way leaves fewer markers,
+never a stale one, since the fingerprints are recorded after it.
+
 Which stages and per-view arrays a store has, their keys and fingerprints, and what a
 restart clears come from the stage registry it is opened with (``pipeline.stages``: this
 module imports only its types). Workers open the store from its path (``RunStore`` pickles as
@@ -137,8 +139,7 @@ class RunStore:
 
     def __init__(self, path: str | Path, registry: Registry):
         self.location = run_location(path)
-        self.path = self.location.local_path() if self.location.is_local else self.location.url
-        """The run folder: a Path, or the URL of one on object storage."""
+        self.path = self.location.folder   # a Path, or the URL of a folder on object storage
         self.registry = registry
         self._group = None
         self._arrays: dict = {}

@@ -16,6 +16,7 @@ writes ``{"cloud": ..., "dsm": ..., "ortho": ..., "tiepoints": ...}`` (what was 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import sys
@@ -37,15 +38,15 @@ def register(subparsers) -> None:
                     "accuracy / completeness mean distances; the DSM and orthophoto against "
                     "ground truth; a run's depth maps against its SfM tie points; JSON on "
                     "stdout.")
-    parser.add_argument("clouds", type=Path, nargs="*", metavar="PRED.ply GT.ply",
+    parser.add_argument("clouds", type=_path_or_url, nargs="*", metavar="PRED.ply GT.ply",
                         help="reconstructed and ground-truth point clouds (with --dsm, the "
                              "ground truth alone is enough)")
-    parser.add_argument("--dsm", type=Path, metavar="DSM.tif",
+    parser.add_argument("--dsm", type=_path_or_url, metavar="DSM.tif",
                         help="also evaluate this DSM against GT.ply rasterised on its grid")
     parser.add_argument("--gsd", type=float, metavar="M",
                         help="ground sample distance for the DSM's within-1-GSD share (default: "
                              "synth_meta.json beside GT.ply, else the DSM's tag)")
-    parser.add_argument("--ortho", type=Path, metavar="ORTHO.tif",
+    parser.add_argument("--ortho", type=_path_or_url, metavar="ORTHO.tif",
                         help="also evaluate this orthophoto against the true one of --synth")
     parser.add_argument("--synth", type=Path, metavar="SCENE",
                         help="the d2hc synth scene folder the run was made of (for --ortho)")
@@ -63,6 +64,32 @@ def register(subparsers) -> None:
     parser.add_argument("--plot", type=Path, metavar="OUT.png",
                         help="also write a precision / recall versus threshold plot")
     parser.set_defaults(func=run)
+
+
+def _path_or_url(text: str) -> Path | str:
+    """A file argument: a path, or a URL on object storage (``s3://bucket/run/dsm.tif``)."""
+    from pipeline.run_location import is_url
+
+    return text if is_url(text) else Path(text)
+
+
+def _fetch_inputs(args: argparse.Namespace, files: contextlib.ExitStack) -> dict[str, str]:
+    """Replace the URLs among the clouds, ``--dsm`` and ``--ortho`` by downloaded copies
+    (removed when ``files`` closes); returns {copy: URL}, to name the URLs in the results."""
+    from pipeline.run_location import fetched, is_url
+
+    names = {}
+
+    def local(value):
+        if value is None or not is_url(value):
+            return value
+        copy = files.enter_context(fetched(value))
+        names[str(copy)] = value
+        return copy
+
+    args.clouds = [local(c) for c in args.clouds]
+    args.dsm, args.ortho = local(args.dsm), local(args.ortho)
+    return names
 
 
 def plot_curve(path: Path, curve: dict, taus: list[float], title: str) -> None:
@@ -138,6 +165,21 @@ def _cloud_metrics(args: argparse.Namespace, pred_path: Path, gt_path: Path) -> 
 def run(args: argparse.Namespace) -> int:
     """Evaluate what the arguments name; prints JSON, returns 0."""
     from pipeline.io.atomic import write_text_atomic
+
+    with contextlib.ExitStack() as files:
+        names = _fetch_inputs(args, files)
+        parts = _evaluate(args)
+    parts = {part: {k: names.get(v, v) if isinstance(v, str) else v for k, v in values.items()}
+             if isinstance(values, dict) else values for part, values in parts.items()}
+    if args.write:
+        write_text_atomic(args.write, json.dumps(parts, indent=1))
+    # the cloud's keys at the top level (as before the rasters), the rasters under their names
+    print(json.dumps({**parts.get("cloud", {}),
+                      **{k: v for k, v in parts.items() if k != "cloud"}}, indent=2))
+    return 0
+
+
+def _evaluate(args: argparse.Namespace) -> dict:
     from pipeline.product_eval import evaluate_dsm, evaluate_ortho
     from pipeline.tiepoint_eval import evaluate_tiepoints, tiepoint_table
 
@@ -155,9 +197,4 @@ def run(args: argparse.Namespace) -> int:
         log.info("evaluating the depth maps of %s against its scene's tie points", args.tiepoints)
         parts["tiepoints"] = evaluate_tiepoints(args.tiepoints)
         print(tiepoint_table(parts["tiepoints"]), file=sys.stderr)
-    if args.write:
-        write_text_atomic(args.write, json.dumps(parts, indent=1))
-    # the cloud's keys at the top level (as before the rasters), the rasters under their names
-    print(json.dumps({**parts.get("cloud", {}),
-                      **{k: v for k, v in parts.items() if k != "cloud"}}, indent=2))
-    return 0
+    return parts

@@ -19,7 +19,7 @@ pytest.importorskip("moto.server")
 from pipeline import run_location as run_location_module   # noqa: E402
 from pipeline.cli import main                               # noqa: E402
 from pipeline.runner import run_pipeline                     # noqa: E402
-from pipeline.store import RunStore                          # noqa: E402
+from pipeline.store import CorruptChunkError, RunStore       # noqa: E402
 from pipeline.stages.registry import REGISTRY                # noqa: E402
 from run_helpers import run_args, run_config, store_arrays   # noqa: E402
 from test_bad_inputs import one_error_line                   # noqa: E402
@@ -189,3 +189,52 @@ def test_no_credentials_is_one_line_naming_the_url(s3, tmp_path, monkeypatch, ca
     assert "s3://runs/nocreds" in line and "NoCredentialsError" in line, line
     assert "expected credentials (AWS_ACCESS_KEY_ID" in line, line
     assert not s3.exists("runs/nocreds")
+
+
+def test_eval_reads_products_from_s3(s3, run_scene, local_run, capsys):
+    """``d2hc eval --dsm s3://.../dsm.tif GT.ply`` gives the figures of the local DSM."""
+    gt = str(run_scene[0] / "gt_points.ply")
+    s3.put_file(str(local_run / "dsm.tif"), "runs/eval/dsm.tif")
+    results = []
+    for dsm in (str(local_run / "dsm.tif"), "s3://runs/eval/dsm.tif"):
+        capsys.readouterr()
+        assert main(["eval", "--dsm", dsm, gt]) == 0
+        results.append(json.loads(capsys.readouterr().out)["dsm"])
+    assert results[1].pop("dsm") == "s3://runs/eval/dsm.tif"
+    results[0].pop("dsm")
+    assert results[1] == results[0]
+
+
+def test_an_upload_happens_only_once_the_file_is_whole(s3):
+    location = run_location_module.run_location("s3://runs/uploads")
+    with pytest.raises(RuntimeError), location.writing("dsm.tif") as path:
+        path.write_bytes(b"half")
+        raise RuntimeError("the encoder failed")
+    assert not location.exists("dsm.tif")
+    with location.writing("dsm.tif") as path:
+        path.write_bytes(b"whole")
+        assert not location.exists("dsm.tif")   # not before the block ends
+    assert location.read_bytes("dsm.tif") == b"whole"
+    assert not path.exists()                    # the local copy is gone
+
+
+def test_a_store_whose_creation_was_cut_short_is_created_again(s3, monkeypatch):
+    url = "s3://runs/halfmade"
+    prints = {n: "x" for n in REGISTRY.fingerprint_names}
+
+    def cut(self, group, *shape):
+        group.create_array("depth", shape=(2, 4, 4), dtype="f4")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(RunStore, "_create_arrays", cut)
+    with pytest.raises(KeyboardInterrupt):
+        RunStore.create_or_open(url, REGISTRY, 2, 4, 4, prints, {})
+    monkeypatch.undo()
+    with pytest.raises(ValueError, match="is not a d2hc run store"):
+        RunStore.open(url, REGISTRY)         # a worker never trusts it
+    store = RunStore.create_or_open(url, REGISTRY, 2, 4, 4, prints, {})
+    assert store.shape == (2, 4, 4)
+    store.write_view("infer", 1, depth=np.ones((4, 4)), prob=np.zeros((4, 4)))
+    assert RunStore.open(url, REGISTRY).read("depth", 1).sum() == 16
+    with pytest.raises(CorruptChunkError, match="no chunk at s3://runs/halfmade/store.zarr/"):
+        store.read("depth", 0)
