@@ -11,8 +11,12 @@ import argparse
 
 def run(args: argparse.Namespace) -> int:
     from pipeline.report import write_report
+    from pipeline.run_location import is_url
     from pipeline.stages.registry import REGISTRY
 
+    if is_url(args.out):
+        raise ValueError(f"d2hc report: OUT {args.out} is a URL; the report reads and writes a "
+                         "local run folder: copy it (aws s3 sync URL DIR), then d2hc report DIR")
     # logs what it wrote; NoRunError (a FileNotFoundError): exit 2
     write_report(args.out, REGISTRY)
     return 0

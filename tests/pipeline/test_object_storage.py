@@ -238,3 +238,13 @@ def test_a_store_whose_creation_was_cut_short_is_created_again(s3, monkeypatch):
     assert RunStore.open(url, REGISTRY).read("depth", 1).sum() == 16
     with pytest.raises(CorruptChunkError, match="no chunk at s3://runs/halfmade/store.zarr/"):
         store.read("depth", 0)
+
+
+def test_report_and_status_on_a_url_answer_in_one_line(s3, capsys):
+    capsys.readouterr()
+    assert main(["report", "s3://runs/whole"]) == 2
+    line = one_error_line(capsys)
+    assert "s3://runs/whole is a URL" in line and "d2hc report DIR" in line, line
+    assert main(["status", "s3://runs/nothing-here"]) == 2
+    line = one_error_line(capsys)
+    assert "no run store at s3://runs/nothing-here/store.zarr" in line, line
