@@ -6,13 +6,13 @@
 Local folders use ``pipeline.io.atomic`` as before: a new file is written beside its final name
 and renamed into place, so readers see the old file or the whole new one.
 
-Object storage (any fsspec URL; ``s3://`` needs the ``s3`` extra, ``s3fs``) has no rename and no
-append, but one upload of an object is atomic: readers see the old object or the whole new one,
+Object storage (the fsspec schemes of ``OBJECT_STORES``; ``s3://`` needs the ``s3`` extra,
+``s3fs``) has no rename and no append, but one upload of an object is atomic: readers see the old object or the whole new one,
 never a part (a single PUT, or a multipart upload, which becomes visible only once complete). So
 each file is written as one upload of its whole contents, after the data it vouches for; files
 that libraries write themselves (GeoTIFF, LAZ, PLY) are written to a private local temporary
 folder on the worker and uploaded when complete (``writing``). Removing a folder is not atomic
-there: its objects are deleted one by one (the run store says why that is safe for markers).
+there: its objects are deleted in batches (the run store says why that is safe for markers).
 Credentials and endpoint come from the standard places: for S3, botocore's environment
 variables (``AWS_ACCESS_KEY_ID``, ``AWS_SECRET_ACCESS_KEY``, ``AWS_ENDPOINT_URL``,
 ``AWS_REGION``...) and files (``~/.aws/credentials``), or fsspec's own config
@@ -58,7 +58,7 @@ class RunLocation:
     def __init__(self, url: str | os.PathLike):
         text = os.fspath(url)
         match = _URL.match(text)
-        self.fs = None
+        self.fs = self.scheme = None
         if match is None:
             self.url = str(Path(text))
             return
@@ -145,12 +145,6 @@ class RunLocation:
     def read_text(self, name: str) -> str:
         return self.read_bytes(name).decode("utf-8")
 
-    def size(self, name: str) -> int:
-        """Bytes of file ``name``; FileNotFoundError when there is none."""
-        if self.is_local:
-            return self.local_path(name).stat().st_size
-        return int(self.fs.size(self._key(name)))
-
     def list(self, folder: str) -> list[str]:
         """Names of the entries directly in ``folder`` (on object storage: its files),
         unsorted; empty when there is no such folder."""
@@ -231,11 +225,11 @@ class RunLocation:
 
     def remove_folder(self, folder: str) -> None:
         """Delete ``folder`` and everything in it: locally all at once (a rename, then the
-        deletion), on object storage object by object."""
+        deletion), on object storage in batches (one listing, then bulk deletes)."""
         if self.is_local:
             remove_folder(self.local_path(folder))
             return
-        found = self.fs.find(self._key(folder))   # one listing, then bulk deletes
+        found = self.fs.find(self._key(folder))
         if found:
             self.fs.rm(found)
 
@@ -250,9 +244,11 @@ class RunLocation:
         return FsspecStore.from_url(self.display(name), storage_options=self.storage_options)
 
     # --- checks ------------------------------------------------------------------------------
-    def check_writable(self) -> None:
+    def check_reachable(self) -> None:
         """``RunLocationError`` naming the URL when its bucket is missing or cannot be reached
-        or read with the credentials found (object storage; local folders: ``pipeline.disk``)."""
+        or listed with the credentials found (object storage; local folders: ``pipeline.disk``).
+        Writing is not tried (it would leave an object): a bucket that may be read but not
+        written fails at the first write, with the store's error."""
         if self.is_local:
             return
         bucket = self.root.split("/", 1)[0]
@@ -298,7 +294,6 @@ def run_location(out: str | os.PathLike) -> RunLocation:
     if isinstance(out, RunLocation):
         return out
     return _cached(os.fspath(out))
-
 
 
 @contextlib.contextmanager

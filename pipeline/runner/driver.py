@@ -365,7 +365,7 @@ def _location(out) -> RunLocation:
         refuse_url(out)
         check_run_folder(Path(out).resolve())
         return run_location(Path(out).resolve())
-    location.check_writable()
+    location.check_reachable()
     return location
 
 
