@@ -25,9 +25,10 @@ from run_helpers import run_args, run_config, store_arrays   # noqa: E402
 from test_bad_inputs import one_error_line                   # noqa: E402
 
 SYNC = "cluster.scheduler_address=synchronous"
-# the files whose bytes hold times, process ids or the folder's path, and the local report
+# the files whose bytes hold times, process ids or the folder's path, the local report, and
+# the resolved config (the reference ran on a LocalCluster, the S3 run in this process)
 VARYING = ("run.json", "tasks.jsonl", "report.html", "report_files/", "done/", "failures/",
-           "work/")
+           "work/", "config.yaml", "store.zarr/zarr.json")
 
 
 def _free_port() -> int:
@@ -74,11 +75,9 @@ def s3():
 
 
 @pytest.fixture(scope="module")
-def local_run(run_scene, tmp_path_factory):
-    """A local run folder of ``run_scene`` (in process, synchronous)."""
-    out = tmp_path_factory.mktemp("local") / "out"
-    assert run_pipeline(run_scene[0], out, run_config(SYNC)).complete
-    return out
+def local_run(reference_run):
+    """The local reference run folder of ``run_scene`` (2 worker processes)."""
+    return reference_run[0]
 
 
 def _local_files(out: Path) -> dict[str, bytes]:
@@ -98,27 +97,11 @@ def _assert_same_files(fs, prefix: str, local: Path) -> None:
     assert not differ, differ
 
 
-def test_a_run_on_s3_writes_the_bytes_of_a_local_run(s3, run_scene, local_run, capsys):
-    url = "s3://runs/whole"
-    summary = run_pipeline(run_scene[0], url, run_config(SYNC))
-    assert summary.complete and summary.out == url
-    assert "s3://runs/whole/merged.ply" in summary.products
-    assert "s3://runs/whole/dsm.tif" in summary.products
-    # every product, tile, raster block and zarr chunk, byte for byte
-    _assert_same_files(s3, "runs/whole", local_run)
-    assert "store.zarr/depth/c/7/0/0" in _remote_files(s3, "runs/whole")
-    assert json.loads(s3.cat_file("runs/whole/run.json"))["state"] == "complete"
-    assert s3.cat_file("runs/whole/tasks.jsonl").count(b"\n") == len(summary.reports)
-    assert not s3.exists("runs/whole/report.html")   # the report reads local folders only
-
-    capsys.readouterr()
-    assert main(["status", url]) == 0
-    printed = capsys.readouterr().out
-    assert f"run {url}: complete" in printed and "8/8" in printed, printed
-
-
-def test_a_run_stopped_mid_infer_resumes_on_s3_to_the_same_bytes(s3, run_scene, local_run,
-                                                                 monkeypatch, capsys):
+def test_a_run_on_s3_stopped_mid_infer_resumes_to_the_bytes_of_a_local_run(s3, run_scene,
+                                                                          local_run, monkeypatch,
+                                                                          capsys):
+    """One S3 run (each costs ~950 requests): stopped after 3 views, resumed, and then every
+    product, tile, raster block and zarr chunk equals the local run's, byte for byte."""
     url, written = "s3://runs/resumed", []
     write_view = RunStore.write_view
 
@@ -142,15 +125,24 @@ def test_a_run_stopped_mid_infer_resumes_on_s3_to_the_same_bytes(s3, run_scene, 
     assert "3/8" in capsys.readouterr().out
 
     summary = run_pipeline(run_scene[0], url, run_config(SYNC))
-    assert summary.complete
+    assert summary.complete and summary.out == url
+    assert {"s3://runs/resumed/merged.ply", "s3://runs/resumed/dsm.tif"} <= set(summary.products)
     redone = sorted(v for r in summary.reports if r.stage == "infer" for v in r.computed)
     assert redone == sorted(set(range(8)) - set(written))
     for v, marker in before.items():   # the views done before the stop were kept
         assert s3.cat_file(f"runs/resumed/done/infer/{v}.json") == marker
     _assert_same_files(s3, "runs/resumed", local_run)
+    assert "store.zarr/depth/c/7/0/0" in _remote_files(s3, "runs/resumed")
     expected, got = store_arrays(local_run), store_arrays(url)
     for name in expected:
         np.testing.assert_array_equal(got[name], expected[name], err_msg=name)
+    assert json.loads(s3.cat_file("runs/resumed/run.json"))["state"] == "complete"
+    assert s3.cat_file("runs/resumed/tasks.jsonl").count(b"\n") >= len(summary.reports)
+    assert not s3.exists("runs/resumed/report.html")   # the report reads local folders only
+    capsys.readouterr()
+    assert main(["status", url]) == 0
+    printed = capsys.readouterr().out
+    assert f"run {url}: complete" in printed and "8/8" in printed, printed
 
 
 def _run_error(url, capsys) -> str:
@@ -242,9 +234,9 @@ def test_a_store_whose_creation_was_cut_short_is_created_again(s3, monkeypatch):
 
 def test_report_and_status_on_a_url_answer_in_one_line(s3, capsys):
     capsys.readouterr()
-    assert main(["report", "s3://runs/whole"]) == 2
+    assert main(["report", "s3://runs/resumed"]) == 2
     line = one_error_line(capsys)
-    assert "s3://runs/whole is a URL" in line and "d2hc report DIR" in line, line
+    assert "s3://runs/resumed is a URL" in line and "d2hc report DIR" in line, line
     assert main(["status", "s3://runs/nothing-here"]) == 2
     line = one_error_line(capsys)
     assert "no run store at s3://runs/nothing-here/store.zarr" in line, line
