@@ -96,15 +96,18 @@ def rasterize_truth(xy, z, grid: RasterGrid, percentile: float = 90.0) -> np.nda
     return cell_heights(xy, z, grid, percentile)[0]
 
 
-def _laplace_solve(values: np.ndarray, fill: np.ndarray) -> np.ndarray:
+def _laplace_solve(values: np.ndarray, fill: np.ndarray, hole: np.ndarray) -> np.ndarray:
     """Harmonic interpolation of ``values`` (H, W) float64 over the cells of ``fill`` (H, W) bool.
 
     Solves the 4-neighbour discrete Laplace equation on the ``fill`` cells with the other
     cells' values as Dirichlet data and zero flux across the raster border (neighbours outside
-    the raster are left out of the stencil), by conjugate gradients on all holes at once.
-    Every 4-connected group of ``fill`` cells must touch a finite non-fill cell, which makes
-    the system symmetric positive definite. Returns (n,) values in ``np.flatnonzero(fill)``
-    order.
+    the raster are left out of the stencil), by conjugate gradients. ``hole`` (H, W) int
+    numbers the holes (4-connected cells of ``fill`` share a number); each hole is its own
+    system with its own step sizes, shift (the mean of its boundary data, for conditioning),
+    stopping test and iteration cap, run side by side: a hole's values depend only on the hole
+    and its border, bit for bit, whatever other holes the raster (or a window of it) holds.
+    Every hole must touch a finite non-fill cell, which makes each system symmetric positive
+    definite. Returns (n,) values in ``np.flatnonzero(fill)`` order.
     """
     height, width = values.shape
     flat_values = values.ravel()
@@ -113,9 +116,10 @@ def _laplace_solve(values: np.ndarray, fill: np.ndarray) -> np.ndarray:
     rows, cols = np.divmod(idx, width)
     pos = np.full(height * width, -1, dtype=np.int64)
     pos[idx] = np.arange(n)
-    shift = float(np.nanmean(flat_values[~fill.ravel()]))  # solve for x - shift (conditioning)
+    _, of = np.unique(hole.ravel()[idx], return_inverse=True)  # hole of each unknown, 0..m-1
+    m = int(of.max()) + 1
     degree = np.zeros(n)
-    rhs = np.zeros(n)
+    known_value, known_of = [], []
     neighbours = []
     for dr, dc in _NEIGHBOURS_4:
         r, c = rows + dr, cols + dc
@@ -124,8 +128,18 @@ def _laplace_solve(values: np.ndarray, fill: np.ndarray) -> np.ndarray:
         unknown = np.where(inside, pos[nb], -1)
         known = inside & (unknown < 0)
         degree += inside
-        rhs[known] += flat_values[nb[known]] - shift
+        known_value.append(np.where(known, flat_values[nb], 0.0))
+        known_of.append(known)
         neighbours.append(np.where(unknown >= 0, unknown, n))  # index n: a padded zero
+    boundary = np.bincount(np.concatenate([of[k] for k in known_of]),
+                           weights=np.concatenate([v[k] for v, k in zip(known_value,
+                                                                          known_of)]),
+                           minlength=m)
+    shift = (boundary / np.bincount(np.concatenate([of[k] for k in known_of]),
+                                    minlength=m))[of]
+    rhs = np.zeros(n)
+    for value, known in zip(known_value, known_of):
+        rhs += np.where(known, value - shift, 0.0)
 
     def apply(x: np.ndarray) -> np.ndarray:
         padded = np.append(x, 0.0)
@@ -134,21 +148,30 @@ def _laplace_solve(values: np.ndarray, fill: np.ndarray) -> np.ndarray:
             out -= padded[nb]
         return out
 
+    def per_hole(a: np.ndarray) -> np.ndarray:
+        return np.bincount(of, weights=a, minlength=m)
+
     x = np.zeros(n)
     r = rhs.copy()
     p = r.copy()
-    rr = float(r @ r)
-    stop = (1e-13 * math.sqrt(float(rhs @ rhs))) ** 2
-    for _ in range(2 * n + 50):
-        if rr <= stop:
+    rr = per_hole(r * r)
+    stop = 1e-26 * per_hole(rhs * rhs)
+    cap = 2 * np.bincount(of, minlength=m) + 50
+    for step in range(int(cap.max())):
+        active = (rr > stop) & (step < cap)
+        if not active.any():
             break
         ap = apply(p)
-        alpha = rr / float(p @ ap)
-        x += alpha * p
-        r -= alpha * ap
-        rr_new = float(r @ r)
-        p = r + (rr_new / rr) * p
-        rr = rr_new
+        with np.errstate(divide="ignore", invalid="ignore"):
+            alpha = np.where(active, rr / per_hole(p * ap), 0.0)
+        on = active[of]
+        x = np.where(on, x + alpha[of] * p, x)
+        r = np.where(on, r - alpha[of] * ap, r)
+        rr_new = per_hole(r * r)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            beta = np.where(active, rr_new / rr, 0.0)
+        p = np.where(on, r + beta[of] * p, p)
+        rr = np.where(active, rr_new, rr)
     return x + shift
 
 
@@ -166,7 +189,9 @@ def fill_holes(heights, max_cells: int) -> np.ndarray:
     gradients to a relative residual of 1e-13 (deterministic; all holes in one system, so the
     iterations grow with the diameter of the widest filled hole, the work with the number of
     filled cells); returns a new array of ``heights``' dtype. A raster with no finite cell is
-    returned unchanged.
+    returned unchanged. Each hole is solved as its own system (``_laplace_solve``), so a
+    filled cell depends only on its hole and the hole's border: filling a window of the
+    raster that holds a hole and its border gives that hole the same values, bit for bit.
     """
     heights = _check_raster(heights, "fill_holes")
     if isinstance(max_cells, bool) or int(max_cells) != max_cells or max_cells < 0:
@@ -182,7 +207,7 @@ def fill_holes(heights, max_cells: int) -> np.ndarray:
     fill = small[labels]
     if not fill.any():
         return out
-    values = _laplace_solve(heights.astype(np.float64), fill)
+    values = _laplace_solve(heights.astype(np.float64), fill, labels)
     out.ravel()[np.flatnonzero(fill)] = values.astype(out.dtype)
     return out
 
