@@ -14,31 +14,36 @@ No data: in memory, float rasters mark missing cells with NaN. On disk they stor
 nodata tag set, and ``read_raster`` turns it back into NaN. Integer rasters (the uint8 RGBA
 orthophoto) carry no nodata value: their validity is the alpha band.
 
-Writer: GDAL's own COG driver through rasterio (``driver="COG"``, GDAL >= 3.1; rasterio
-stages the bands in a MEM dataset and the driver copies them into the COG on close, so the
-raster is held in memory twice while writing). 512 x 512 tiles, DEFLATE with the predictor
-suited to the data type, internal overviews (halving until the raster fits one tile,
-resampled with ``overview_resampling``, honouring nodata and alpha). rio-cogeo is used only
-to validate.
+Writer: windows of the raster go to a tiled GeoTIFF staged beside the file (``cog_writer``);
+GDAL's own COG driver (GDAL >= 3.1) then copies it into the COG and builds the overviews from
+it through a bounded block cache, so no process holds the whole raster (``write_cog`` is the
+one-window case, for callers that have the array). 512 x 512 tiles, DEFLATE with the
+predictor suited to the data type, internal overviews (halving until the raster fits one
+tile, resampled with ``overview_resampling``, honouring nodata and alpha). rio-cogeo is used
+only to validate.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Literal
 
 import numpy as np
 import rasterio
+import rasterio.shutil
+import rasterio.windows
 from rasterio.crs import CRS
 from rasterio.enums import ColorInterp
 from rasterio.errors import CRSError
 from rio_cogeo.cogeo import cog_validate
 
-from pipeline.io.atomic import atomic_path
+from pipeline.io.atomic import atomic_path, temporary_name
 from tiling.raster import RasterGrid
+from tiling.windows import Window
 
 FRAME_TAG = "D2HC_FRAME"
 """Dataset tag naming the kind of product coordinates: ``crs`` or ``local``."""
@@ -56,6 +61,8 @@ BLOCK_SIZE = 512
 """Side of the COG's internal tiles, pixels."""
 DEFAULT_FLOAT_NODATA = -9999.0
 """Value stored on disk in the missing cells of float rasters."""
+DEFAULT_CACHE_MB = 64
+"""GDAL's block cache while a COG is written (MB): what copying and overviews may hold."""
 
 OverviewResampling = Literal["nearest", "average", "bilinear", "cubic", "cubicspline",
                              "lanczos", "mode", "rms"]
@@ -77,12 +84,12 @@ def _bands(data, grid: RasterGrid, path: Path) -> np.ndarray:
     return array
 
 
-def _colour_interpretation(array: np.ndarray) -> list[ColorInterp] | None:
+def _colour_interpretation(dtype: np.dtype, count: int) -> list[ColorInterp] | None:
     """RGB(A) for 3- or 4-band uint8 rasters (photometric RGB, 4th band alpha), else None."""
-    if array.dtype != np.uint8 or array.shape[0] not in (3, 4):
+    if dtype != np.uint8 or count not in (3, 4):
         return None
     rgba = [ColorInterp.red, ColorInterp.green, ColorInterp.blue, ColorInterp.alpha]
-    return rgba[:array.shape[0]]
+    return rgba[:count]
 
 
 def _check_tags(tags: Mapping[str, str] | None, path: Path) -> dict[str, str]:
@@ -104,34 +111,96 @@ def write_cog(path: str | os.PathLike, data, grid: RasterGrid, crs_wkt: str | No
               overview_resampling: OverviewResampling = "average") -> None:
     """Write ``data`` (H, W) or (bands, H, W) on ``grid`` as a Cloud-Optimized GeoTIFF, atomically.
 
+    The whole array at once: ``cog_writer`` with one window (see there for the arguments).
+    Float data: NaN cells are stored as ``nodata`` (default -9999.0; NaN allowed); cells
+    already holding ``nodata`` are missing too, so the caller may pass either form.
+    """
+    path = Path(path)
+    array = _bands(data, grid, path)
+    with cog_writer(path, grid, array.shape[0], array.dtype, crs_wkt, nodata, tags, band_names,
+                    overview_resampling) as writer:
+        writer.write(array, Window(0, 0, grid.height, grid.width))
+
+
+@contextlib.contextmanager
+def _scratch(path: Path) -> Iterator[Path]:
+    """A hidden, unique sibling path of ``path``, removed afterwards with whatever GDAL put
+    beside it (``.aux.xml``, ``.ovr``)."""
+    scratch = temporary_name(path, keep_suffix=True)
+    try:
+        yield scratch
+    finally:
+        with os.scandir(scratch.parent) as entries:  # a fresh uuid in the name: only ours
+            ours = [Path(e.path) for e in entries if e.name.startswith(scratch.name)]
+        for leftover in ours:
+            leftover.unlink(missing_ok=True)
+
+
+class CogWindows:
+    """A COG being written window by window (``write``); see ``cog_writer``."""
+
+    def __init__(self, dataset, count: int, dtype: np.dtype, nodata: float | None,
+                 path: Path) -> None:
+        self._dataset, self.count, self.dtype, self._nodata = dataset, count, dtype, nodata
+        self._path = path
+
+    def write(self, data, window: Window) -> None:
+        """Store ``data`` (h, w) or (bands, h, w) at ``window`` of the grid; float NaN cells
+        become the nodata value."""
+        array = np.asarray(data)
+        if array.ndim == 2:
+            array = array[None]
+        if array.shape != (self.count, window.height, window.width) or array.dtype != self.dtype:
+            raise ValueError(f"{self._path}: window data must be {self.dtype} "
+                             f"({self.count}, {window.height}, {window.width}), got "
+                             f"{array.dtype} {np.shape(data)}")
+        if self._nodata is not None and not np.isnan(self._nodata):
+            array = np.where(np.isnan(array), np.asarray(self._nodata, array.dtype), array)
+        self._dataset.write(array, window=rasterio.windows.Window(window.col, window.row,
+                                                                  window.width, window.height))
+
+
+@contextlib.contextmanager
+def cog_writer(path: str | os.PathLike, grid: RasterGrid, count: int, dtype,
+               crs_wkt: str | None, nodata: float | None = None,
+               tags: Mapping[str, str] | None = None, band_names: Sequence[str] | None = None,
+               overview_resampling: OverviewResampling = "average",
+               cache_mb: int = DEFAULT_CACHE_MB) -> Iterator[CogWindows]:
+    """Write a ``count``-band Cloud-Optimized GeoTIFF on ``grid`` window by window, atomically:
+    ``with cog_writer(...) as cog: cog.write(block, window)`` for windows that cover the grid.
+
     ``crs_wkt``: the CRS of the product coordinates (WKT, or anything
     ``rasterio.crs.CRS.from_user_input`` takes, e.g. ``"EPSG:32632"``), or None for a local
-    frame: then the file has no CRS and ``D2HC_FRAME=local``. Float data: NaN cells are stored
-    as ``nodata`` (default -9999.0; NaN allowed); cells already holding ``nodata`` are missing
-    too, so the caller may pass either form. Integer data takes no ``nodata`` (use an alpha
-    band). 3- and 4-band uint8 data is
-    written as RGB (photometric RGB), the 4th band as alpha. ``tags``: string values for the
-    dataset's default metadata domain; ``band_names``: one description per band. The file
-    appears under ``path`` only once complete (temporary sibling + rename); on error nothing is
-    left behind.
+    frame: then the file has no CRS and ``D2HC_FRAME=local``. Float rasters get ``nodata``
+    (default -9999.0); integer rasters take none (use an alpha band). 3- and 4-band uint8 data
+    is written as RGB (photometric RGB), the 4th band as alpha. ``tags``: string values for
+    the dataset's default metadata domain; ``band_names``: one description per band.
+
+    The windows go to a tiled GeoTIFF staged beside ``path`` (``BLOCK_SIZE`` tiles, ZSTD
+    level 1); on leaving the block GDAL's COG driver copies it into the COG and builds the
+    overviews from it, both through GDAL's block cache held to ``cache_mb`` MB, so memory
+    does not grow with the raster (disk: the staged file and a third of the COG for the
+    overviews, removed after). The file appears under ``path`` only once complete; on error
+    nothing is left behind.
     """
     path = Path(path)
     if not isinstance(grid, RasterGrid):
         raise TypeError(f"{path}: grid must be a RasterGrid, got {type(grid).__name__}")
-    array = _bands(data, grid, path)
+    dtype = np.dtype(dtype)
+    if dtype.name not in _DTYPES or int(count) < 1:
+        raise ValueError(f"{path}: need at least one band of a data type in {_DTYPES}, got "
+                         f"{count} of {dtype}")
+    count = int(count)
     tags = _check_tags(tags, path)
     if overview_resampling not in _RESAMPLINGS:
         raise ValueError(f"{path}: overview_resampling must be one of {_RESAMPLINGS}, "
                          f"got {overview_resampling!r}")
     if band_names is not None:
         band_names = list(band_names)
-        if len(band_names) != array.shape[0] or not all(isinstance(n, str) for n in band_names):
-            raise ValueError(f"{path}: band_names must be {array.shape[0]} strings, "
-                             f"got {band_names!r}")
-    if np.issubdtype(array.dtype, np.floating):
+        if len(band_names) != count or not all(isinstance(n, str) for n in band_names):
+            raise ValueError(f"{path}: band_names must be {count} strings, got {band_names!r}")
+    if np.issubdtype(dtype, np.floating):
         nodata = DEFAULT_FLOAT_NODATA if nodata is None else float(nodata)
-        if not np.isnan(nodata):
-            array = np.where(np.isnan(array), np.asarray(nodata, array.dtype), array)
     elif nodata is not None:
         raise ValueError(f"{path}: integer rasters take no nodata value (got {nodata!r}); "
                          f"mark invalid pixels with an alpha band")
@@ -140,19 +209,24 @@ def write_cog(path: str | os.PathLike, data, grid: RasterGrid, crs_wkt: str | No
     except (CRSError, ValueError, TypeError) as exc:  # e.g. 'EPSG:x' fails in int()
         raise ValueError(f"{path}: cannot interpret the CRS {crs_wkt!r}: {exc}") from None
     tags[FRAME_TAG] = "local" if crs is None else "crs"
-    profile = dict(driver="COG", width=grid.width, height=grid.height, count=array.shape[0],
-                   dtype=array.dtype.name, transform=grid.transform(), crs=crs, nodata=nodata,
-                   blocksize=BLOCK_SIZE, compress="DEFLATE", predictor="YES",
-                   overview_resampling=overview_resampling.upper(), bigtiff="IF_SAFER")
-    colours = _colour_interpretation(array)
-    with atomic_path(path, side_files=True) as tmp:  # GDAL may add an .aux.xml beside it
-        with rasterio.open(tmp, "w", **profile) as dst:
-            dst.write(array)
+    staged = dict(driver="GTiff", width=grid.width, height=grid.height, count=count,
+                  dtype=dtype.name, transform=grid.transform(), crs=crs, nodata=nodata,
+                  tiled=True, blockxsize=BLOCK_SIZE, blockysize=BLOCK_SIZE, compress="ZSTD",
+                  zstd_level=1, bigtiff="IF_SAFER")
+    cog = dict(driver="COG", blocksize=BLOCK_SIZE, compress="DEFLATE", predictor="YES",
+               overview_resampling=overview_resampling.upper(), bigtiff="IF_SAFER")
+    colours = _colour_interpretation(dtype, count)
+    with (rasterio.Env(GDAL_CACHEMAX=int(cache_mb) * 2 ** 20),
+          atomic_path(path, side_files=True) as tmp,  # GDAL may add an .aux.xml beside it
+          _scratch(tmp) as source):
+        with rasterio.open(source, "w", **staged) as dst:
             if colours is not None:
                 dst.colorinterp = colours
             if band_names is not None:
                 dst.descriptions = tuple(band_names)
             dst.update_tags(**tags)
+            yield CogWindows(dst, count, dtype, nodata, path)
+        rasterio.shutil.copy(source, tmp, **cog)
 
 
 def grid_from_transform(transform, width: int, height: int, name: str = "raster") -> RasterGrid:

@@ -157,8 +157,13 @@ def test_a_failed_write_leaves_no_file_and_keeps_the_old_one(tmp_path, monkeypat
     def fail(*args, **kwargs):
         raise OSError("disk full")
 
-    # fail while GDAL writes the bands into the staged dataset
-    monkeypatch.setattr(rasterio.io.BufferedDatasetWriter, "write", fail)
+    # fail while GDAL writes the bands into the staged GeoTIFF
+    monkeypatch.setattr(rasterio.io.DatasetWriter, "write", fail)
+    with pytest.raises(OSError, match="disk full"):
+        write_cog(path, _dsm(UTM_GRID, seed=6), UTM_GRID, None)
+    monkeypatch.undo()
+    # fail while the COG driver copies the staged GeoTIFF
+    monkeypatch.setattr(geotiff.rasterio.shutil, "copy", fail)
     with pytest.raises(OSError, match="disk full"):
         write_cog(path, _dsm(UTM_GRID, seed=6), UTM_GRID, None)
     monkeypatch.undo()
