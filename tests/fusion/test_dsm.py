@@ -124,6 +124,18 @@ def test_fill_holes_fills_small_notches_on_the_border_from_their_inner_side():
     assert np.isnan(fill_holes(everything_missing, max_cells=100)).all()
 
 
+def test_a_hole_is_filled_the_same_to_the_bit_whatever_else_the_raster_holds():
+    rng = np.random.default_rng(7)
+    rows, cols = np.mgrid[0:80, 0:90]
+    heights = 20 + np.sin(cols / 7.0) * 3 + np.cos(rows / 5.0) * 2    # float64: every bit shows
+    heights[rng.random(heights.shape) < 0.1] = np.nan
+    heights[30:36, 40:47] = np.nan                          # a 42-cell hole
+    whole = fill_holes(heights, max_cells=64)
+    crop = fill_holes(heights[20:46, 30:57], max_cells=64)  # the hole, its border, fewer others
+    np.testing.assert_array_equal(crop[10:16, 10:17], whole[30:36, 40:47])
+    assert np.isfinite(whole[30:36, 40:47]).all()
+
+
 def test_hillshade_is_brighter_on_a_slope_facing_the_light():
     r, c = np.mgrid[:16, :16].astype(np.float64)
     # light from the north-west (315 deg); rows go south, columns east
