@@ -239,3 +239,7 @@ cluster:
   task_retries: 1
   # When resuming, read back the chunks of views marked done and redo damaged ones.
   verify_on_resume: true
+  # Memory (MB) a dsm or ortho mosaic task works in: the DSM, hillshade, orthophoto and
+  # coverage are written window by window within it, however large the raster (plus one
+  # decoded tile block; bench/mosaic_memory.py measures it).
+  mosaic_memory_mb: 512

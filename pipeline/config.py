@@ -378,6 +378,9 @@ class ClusterSection:
     """Dask retries of a task that raised (per-view errors are recorded, not raised)."""
     verify_on_resume: bool = True
     """When resuming, read back the chunks of views marked done and redo damaged ones."""
+    mosaic_memory_mb: int = 512
+    """Memory (MB) a dsm or ortho mosaic task works in: it writes the rasters window by window
+    within it, however large they are (plus one decoded tile block)."""
 
     def __post_init__(self) -> None:
         for name in ("n_workers", "task_retries"):
@@ -387,6 +390,8 @@ class ClusterSection:
                      "fuse_tiles_per_task"):
             if getattr(self, name) < 1:
                 raise ValueError(f"cluster.{name} must be >= 1, got {getattr(self, name)}")
+        if self.mosaic_memory_mb < 16:
+            raise ValueError(f"cluster.mosaic_memory_mb must be >= 16, got {self.mosaic_memory_mb}")
         if (self.adapt_min is None) != (self.adapt_max is None):
             raise ValueError("cluster.adapt_min and cluster.adapt_max go together "
                              f"(got {self.adapt_min!r} and {self.adapt_max!r})")

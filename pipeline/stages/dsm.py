@@ -2,7 +2,8 @@
 
 Keys: tile ids, then "mosaic". A tile task takes, per cell of its core, the ``dsm.percentile``
 of the heights of the tile's fused points in it (NaN: no point); the mosaic pastes the
-blocks, fills holes up to ``dsm.fill_max_cells`` cells and writes:
+blocks, fills holes up to ``dsm.fill_max_cells`` cells and writes, window by window within
+``cluster.mosaic_memory_mb`` (``write_dsm_mosaic``):
 
     OUT/dsm.tif                 float32 COG, nodata -9999 (pipeline.io.geotiff)
     OUT/dsm_hillshade.png       preview
@@ -20,14 +21,16 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.io.geotiff import GSD_TAG, PERCENTILE_TAG
+from pipeline.io.raster_blocks import TileBlocks, npy_windows
 from pipeline.run_folder import (DSM_FILE, DSM_FILLED, DSM_PREVIEW, RASTER_DIR, block_path,
                                  raster_products, tile_path)
-from pipeline.stages.rasters import (MOSAIC_KEY, block_offset, mosaic, preview, product_tags,
-                                     raster_keys, raster_plan, save_array, save_block,
-                                     tile_raster)
+from pipeline.stages.rasters import (MOSAIC_KEY, MosaicBudget, Preview, block_offset,
+                                     mosaic_budget, product_tags, raster_keys, raster_plan,
+                                     save_block, tile_blocks, tile_raster)
 from pipeline.stages.records import PlanContext, RunContext, Task, TaskReport, task_key
 from pipeline.stages.spec import Output, Stage
 from pipeline.stages.worker import run_keyed
+from tiling.raster import RasterGrid
 
 log = logging.getLogger("pipeline.stages")
 
@@ -75,34 +78,71 @@ def task(ctx: RunContext, tile_id: str, *after) -> TaskReport:
     return run_keyed("dsm", tile_id, ctx, work)
 
 
+DSM_BYTES_PER_CELL = 64
+"""Peak bytes per cell of a window (grown by its halo) in the DSM mosaic: the heights, their
+filled copy and hillshade's float64 temporaries (measured with tracemalloc, rounded up)."""
+
+
 def mosaic_task(ctx: RunContext, tile_ids: tuple[str, ...], *after) -> TaskReport:
     """Paste the tiles' DSM blocks, fill holes up to ``dsm.fill_max_cells`` and write
-    ``OUT/dsm.tif``, its hillshade preview and the filled array for the orthophoto."""
-    from fusion.dsm import fill_holes, hillshade
-    from pipeline.image_io import write_png
-    from pipeline.io.geotiff import write_cog
+    ``OUT/dsm.tif``, its hillshade preview and the filled array for the orthophoto, window
+    by window (``write_dsm_mosaic``)."""
 
     def work(store):
         tile_plan = raster_plan(ctx)
-        heights = mosaic(ctx, tile_plan.raster, "dsm", tile_ids,
-                         {"heights": (np.nan, np.float32, ())})["heights"]
-        filled = fill_holes(heights, ctx.config.dsm.fill_max_cells).astype(np.float32)
-        out = Path(ctx.out)
         tags = {**product_tags(ctx, "dsm"), PERCENTILE_TAG: str(ctx.config.dsm.percentile)}
         if tile_plan.gsd_m is not None:
             tags[GSD_TAG] = repr(tile_plan.gsd_m)
-        write_cog(out / DSM_FILE, np.where(np.isfinite(filled), filled, DSM_NODATA)
-                  .astype(np.float32), tile_plan.raster, ctx.products.crs_wkt,
-                  nodata=DSM_NODATA, tags=tags)
-        write_png(out / DSM_PREVIEW, preview(hillshade(filled, tile_plan.raster.cell_m)))
-        save_array(out / RASTER_DIR / DSM_FILLED, filled)
-        finite = np.isfinite(filled)
-        return {"cells": int(finite.sum()), "filled_cells": int(finite.sum()
-                                                                - np.isfinite(heights).sum()),
-                "cell_m": tile_plan.raster.cell_m, "width": tile_plan.raster.width,
+        budget = mosaic_budget(ctx)
+        blocks = tile_blocks(ctx, "dsm", tile_ids, {"heights": (np.nan, np.float32, ())}, budget)
+        counts = write_dsm_mosaic(Path(ctx.out), blocks, tile_plan.raster,
+                                  ctx.config.dsm.fill_max_cells, ctx.products.crs_wkt, tags,
+                                  budget)
+        return {**counts, "cell_m": tile_plan.raster.cell_m, "width": tile_plan.raster.width,
                 "height": tile_plan.raster.height}
 
     return run_keyed("dsm", MOSAIC_KEY, ctx, work)
+
+
+def write_dsm_mosaic(out: Path, blocks: TileBlocks, raster: RasterGrid, fill_max_cells: int,
+                     crs_wkt: str | None, tags: dict, budget: MosaicBudget) -> dict:
+    """``OUT/dsm.tif``, ``OUT/dsm_hillshade.png`` and ``OUT/rasters/dsm_filled.npy`` from the
+    tile blocks, window by window; returns the counts of finite and of filled cells.
+
+    Each window is read with a halo of ``fill_max_cells + 1`` cells: a hole that reaches a
+    window's cells or their one-cell hillshade halo and is small enough to be filled lies
+    wholly inside it with its border (an 8-connected hole leaving the halo spans more than
+    ``fill_max_cells`` cells), and ``fill_holes`` solves each hole on its own, so the filled
+    cells and the hillshade (central differences over the one-cell halo, one-sided only at the
+    raster's edges) equal those of the whole raster bit for bit.
+    """
+    from fusion.dsm import fill_holes, hillshade
+    from pipeline.image_io import write_png
+    from pipeline.io.geotiff import cog_writer
+
+    halo = fill_max_cells + 1
+    shade = Preview(raster.shape)
+    windows = budget.windows(raster.shape, DSM_BYTES_PER_CELL, halo, shade.nbytes)
+    (out / RASTER_DIR).mkdir(parents=True, exist_ok=True)
+    cells = filled_cells = 0
+    with (cog_writer(out / DSM_FILE, raster, 1, np.float32, crs_wkt, nodata=DSM_NODATA,
+                     tags=tags, cache_mb=budget.gdal_cache_mb) as cog,
+          npy_windows(out / RASTER_DIR / DSM_FILLED, raster.shape, np.float32) as npy):
+        for window in windows:
+            outer = window.grown(halo, raster.shape)
+            heights = blocks.read(outer)["heights"]
+            filled = fill_holes(heights, fill_max_cells).astype(np.float32)
+            lit = window.grown(1, raster.shape)
+            shade.add(hillshade(filled[lit.within(outer)], raster.cell_m)[window.within(lit)],
+                      window)
+            core = window.within(outer)
+            cog.write(filled[core], window)
+            npy.write(filled[core], window)
+            finite = int(np.isfinite(filled[core]).sum())
+            cells += finite
+            filled_cells += finite - int(np.isfinite(heights[core]).sum())
+    write_png(out / DSM_PREVIEW, shade.image())
+    return {"cells": cells, "filled_cells": filled_cells}
 
 
 def verify(run: PlanContext) -> list[Task]:

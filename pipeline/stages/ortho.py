@@ -3,7 +3,8 @@ then per tile, then the mosaic.
 
 Keys: "gains", tile ids, "mosaic". The gains are estimated once for the scene (so that every
 tile divides out the same gains and tiles match at their borders); a tile task colours each
-filled DSM cell of its core from the views that see it (``fusion.ortho``); the mosaic writes:
+filled DSM cell of its core from the views that see it (``fusion.ortho``); the mosaic writes,
+window by window within ``cluster.mosaic_memory_mb`` (``write_ortho_mosaic``):
 
     OUT/ortho.tif             RGBA uint8 COG on the DSM's grid
     OUT/ortho.png             preview
@@ -22,15 +23,17 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.io.raster_blocks import TileBlocks, npy_windows
 from pipeline.run_folder import (COVERAGE, DSM_FILLED, ORTHO_FILE, ORTHO_GAINS, ORTHO_PREVIEW,
                                  RASTER_DIR, TilePlan, block_path, raster_products)
-from pipeline.stages.rasters import (MOSAIC_KEY, block_offset, mosaic, preview, product_tags,
-                                     raster_keys, raster_plan, save_array, save_block,
-                                     tile_raster)
+from pipeline.stages.rasters import (MOSAIC_KEY, MosaicBudget, Preview, block_offset,
+                                     mosaic_budget, product_tags, raster_keys, raster_plan,
+                                     save_array, save_block, tile_blocks, tile_raster)
 from pipeline.stages.records import PlanContext, RunContext, Task, TaskReport, task_key
 from pipeline.stages.spec import Output, Stage
 from pipeline.stages.worker import run_keyed, worker_scene
 from tiling import assign_views_to_tiles
+from tiling.raster import RasterGrid
 
 log = logging.getLogger("pipeline.stages")
 
@@ -156,24 +159,49 @@ def task(ctx: RunContext, tile_id: str, views: tuple[int, ...], *after) -> TaskR
     return run_keyed("ortho", tile_id, ctx, work)
 
 
+ORTHO_BYTES_PER_CELL = 24
+"""Peak bytes per cell of a window in the orthophoto mosaic: RGBA, coverage, the band-major
+copy the COG takes and the preview's partial sums (measured with tracemalloc, rounded up)."""
+
+
 def mosaic_task(ctx: RunContext, tile_ids: tuple[str, ...], *after) -> TaskReport:
     """Paste the tiles' orthophoto blocks into ``OUT/ortho.tif`` (RGBA), its preview and the
-    coverage map."""
-    from pipeline.image_io import write_png
-    from pipeline.io.geotiff import write_cog
+    coverage map, window by window (``write_ortho_mosaic``)."""
 
     def work(store):
-        tile_plan = raster_plan(ctx)
-        pasted = mosaic(ctx, tile_plan.raster, "ortho", tile_ids,
-                        {"rgba": (0, np.uint8, (4,)), "num_views": (0, np.uint16, ())})
-        out = Path(ctx.out)
-        write_cog(out / ORTHO_FILE, np.moveaxis(pasted["rgba"], -1, 0), tile_plan.raster,
-                  ctx.products.crs_wkt, tags=product_tags(ctx, "ortho"))
-        write_png(out / ORTHO_PREVIEW, preview(pasted["rgba"]))
-        save_array(out / RASTER_DIR / COVERAGE, pasted["num_views"])
-        return {"cells": int((pasted["rgba"][..., 3] > 0).sum())}
+        raster = raster_plan(ctx).raster
+        budget = mosaic_budget(ctx)
+        blocks = tile_blocks(ctx, "ortho", tile_ids, {"rgba": (0, np.uint8, (4,)),
+                                                      "num_views": (0, np.uint16, ())}, budget)
+        return write_ortho_mosaic(Path(ctx.out), blocks, raster, ctx.products.crs_wkt,
+                                  product_tags(ctx, "ortho"), budget)
 
     return run_keyed("ortho", MOSAIC_KEY, ctx, work)
+
+
+def write_ortho_mosaic(out: Path, blocks: TileBlocks, raster: RasterGrid, crs_wkt: str | None,
+                       tags: dict, budget: MosaicBudget) -> dict:
+    """``OUT/ortho.tif``, ``OUT/ortho.png`` and ``OUT/rasters/coverage.npy`` from the tile
+    blocks (``rgba`` (h, w, 4) uint8, ``num_views`` (h, w) uint16), window by window; returns
+    the count of cells with colour."""
+    from pipeline.image_io import write_png
+    from pipeline.io.geotiff import cog_writer
+
+    preview = Preview(raster.shape, (4,))
+    windows = budget.windows(raster.shape, ORTHO_BYTES_PER_CELL, 0, preview.nbytes)
+    (out / RASTER_DIR).mkdir(parents=True, exist_ok=True)
+    cells = 0
+    with (cog_writer(out / ORTHO_FILE, raster, 4, np.uint8, crs_wkt, tags=tags,
+                     cache_mb=budget.gdal_cache_mb) as cog,
+          npy_windows(out / RASTER_DIR / COVERAGE, raster.shape, np.uint16) as coverage):
+        for window in windows:
+            block = blocks.read(window)
+            cog.write(np.moveaxis(block["rgba"], -1, 0), window)
+            coverage.write(block["num_views"], window)
+            preview.add(block["rgba"], window)
+            cells += int((block["rgba"][..., 3] > 0).sum())
+    write_png(out / ORTHO_PREVIEW, preview.image())
+    return {"cells": cells}
 
 
 def verify(run: PlanContext) -> list[Task]:

@@ -5,19 +5,28 @@ Per tile, a task computes the cells of the scene's raster (``TilePlan.raster``) 
 tile's core: the tile edges lie on cell edges, so the tiles partition the cells and the mosaic
 is the tiles' blocks pasted side by side, with no seam and no cell twice. Blocks go to
 ``OUT/rasters/<stage>/<tile id>.npz`` (arrays and their ``row``, ``col`` in the raster).
+
+The mosaic never holds the whole raster: it walks windows of it (``tiling.windows``, sides
+multiples of the COG's 512-cell blocks) sized so that one window's arrays, the cache of
+decoded tile blocks and GDAL's cache stay within ``cluster.mosaic_memory_mb``
+(``MosaicBudget``), reads each window from the blocks it overlaps (``TileBlocks``), and writes
+the COG, the ``.npy`` rasters and a decimated preview (``Preview``) window by window.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from pipeline.io.atomic import write_arrays_atomic
-from pipeline.io.geotiff import PRODUCT_FRAME_TAG, PRODUCT_TAG
+from pipeline.io.geotiff import BLOCK_SIZE, PRODUCT_FRAME_TAG, PRODUCT_TAG
+from pipeline.io.raster_blocks import TileBlocks
 from pipeline.run_folder import TilePlan, block_path, read_tile_plan
 from pipeline.stages.records import RunContext
 from tiling.raster import RasterGrid
+from tiling.windows import Window, raster_windows, window_side
 
 PREVIEW_MAX_PX = 2048
 MOSAIC_KEY = "mosaic"
@@ -67,29 +76,86 @@ def product_tags(ctx: RunContext, what: str) -> dict:
     return {PRODUCT_TAG: what, PRODUCT_FRAME_TAG: ctx.products.frame_json()}
 
 
-def mosaic(ctx: RunContext, raster: RasterGrid, stage: str, tile_ids, fields: dict
-           ) -> dict[str, np.ndarray]:
-    """The blocks of ``tile_ids`` pasted into whole-raster arrays; ``fields`` name -> (fill,
+@dataclass(frozen=True)
+class MosaicBudget:
+    """How a mosaic task shares ``cluster.mosaic_memory_mb`` out: GDAL's block cache while
+    the COG is copied (an eighth, at most 256 MB), the cache of decoded tile blocks (a
+    quarter) and the arrays of one window and the preview (the rest)."""
+
+    memory_mb: int
+
+    @property
+    def gdal_cache_mb(self) -> int:
+        return max(8, min(256, self.memory_mb // 8))
+
+    @property
+    def block_cache_bytes(self) -> int:
+        return self.memory_mb * 2 ** 20 // 4
+
+    def windows(self, shape: tuple[int, int], bytes_per_cell: float, halo: int,
+                preview_bytes: int) -> list[Window]:
+        """Windows of a raster of ``shape`` whose cells, grown by ``halo``, take at most the
+        window's share at ``bytes_per_cell`` (at least one ``BLOCK_SIZE`` square)."""
+        share = self.memory_mb * 2 ** 20 * 5 // 8 - preview_bytes
+        side = window_side(max(share, 1), bytes_per_cell, halo, BLOCK_SIZE)
+        return raster_windows(shape, side)
+
+
+def mosaic_budget(ctx: RunContext) -> MosaicBudget:
+    return MosaicBudget(ctx.config.cluster.mosaic_memory_mb)
+
+
+def tile_blocks(ctx: RunContext, stage: str, tile_ids, fields: dict,
+                budget: MosaicBudget) -> TileBlocks:
+    """The blocks of ``tile_ids`` of ``stage``, read per window; ``fields`` name -> (fill,
     dtype, extra trailing shape)."""
-    out = {name: np.full((raster.height, raster.width, *shape), fill, dtype)
-           for name, (fill, dtype, shape) in fields.items()}
-    for tile_id in tile_ids:
-        with np.load(block_path(ctx.out, stage, tile_id)) as block:
-            row, col = int(block["row"]), int(block["col"])
-            for name in fields:
-                data = block[name]
-                if data.size:
-                    out[name][row:row + data.shape[0], col:col + data.shape[1]] = data
-    return out
+    return TileBlocks([block_path(ctx.out, stage, t) for t in tile_ids], fields,
+                      budget.block_cache_bytes)
 
 
-def preview(image: np.ndarray) -> np.ndarray:
-    """``image`` shrunk (area average) so its longer side is at most PREVIEW_MAX_PX."""
-    import cv2
+class Preview:
+    """A preview of an (H, W[, C]) uint8 raster built window by window (``add``), by
+    decimation: with ``factor = ceil(max(H, W) / PREVIEW_MAX_PX)``, preview pixel (i, j) is
+    the mean, rounded half up, of the raster's cells in rows ``[i f, (i + 1) f)`` and columns
+    ``[j f, (j + 1) f)`` (fewer at the east and south edges). A raster that fits is its own
+    preview (factor 1)."""
 
-    height, width = image.shape[:2]
-    scale = PREVIEW_MAX_PX / max(height, width, 1)
-    if scale >= 1:
-        return image
-    size = (max(1, round(width * scale)), max(1, round(height * scale)))
-    return cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+    def __init__(self, shape: tuple[int, int], channels: tuple[int, ...] = ()) -> None:
+        height, width = shape
+        self.shape = (height, width)
+        self.factor = max(1, -(-max(height, width) // PREVIEW_MAX_PX))
+        f = self.factor
+        self._sums = np.zeros((-(-height // f), -(-width // f), *channels),
+                              np.uint8 if f == 1 else np.uint32)
+
+    @property
+    def nbytes(self) -> int:
+        return self._sums.nbytes
+
+    def add(self, image: np.ndarray, window: Window) -> None:
+        """The raster's cells ``image`` (window.height, window.width[, C]) at ``window``."""
+        f = self.factor
+        if f == 1:
+            self._sums[window.slices()] = image
+            return
+        part = image
+        for axis, start, size in ((0, window.row, window.height), (1, window.col, window.width)):
+            cuts = np.flatnonzero((start + np.arange(size)) % f == 0)
+            cuts = cuts if len(cuts) and cuts[0] == 0 else np.r_[0, cuts]
+            part = np.add.reduceat(part, cuts, axis=axis, dtype=np.uint32)
+        r, c = window.row // f, window.col // f
+        self._sums[r:r + part.shape[0], c:c + part.shape[1]] += part
+
+    def image(self) -> np.ndarray:
+        """The preview, uint8 (ceil(H / f), ceil(W / f)[, C])."""
+        f = self.factor
+        if f == 1:
+            return self._sums
+        rows = np.diff(np.minimum(np.arange(self._sums.shape[0] + 1) * f, self.shape[0]))
+        cols = np.diff(np.minimum(np.arange(self._sums.shape[1] + 1) * f, self.shape[1]))
+        out = np.empty(self._sums.shape, np.uint8)
+        for r in range(0, len(rows), 256):        # 256 preview rows at a time: small temporaries
+            counts = (rows[r:r + 256, None] * cols[None, :]).astype(np.uint32)
+            counts = counts.reshape(counts.shape + (1,) * (self._sums.ndim - 2))
+            out[r:r + 256] = (self._sums[r:r + 256] + counts // 2) // counts
+        return out

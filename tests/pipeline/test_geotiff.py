@@ -192,3 +192,128 @@ def test_write_png_writes_rgb_in_rgb_order(tmp_path):
     with pytest.raises(ValueError, match="uint8"):
         write_png(tmp_path / "f.png", gray.astype(np.float32))
     assert sorted(os.listdir(tmp_path)) == ["g.png", "p.png"]
+
+
+# --- windowed mosaics: tile blocks on disk -> COG, .npy and preview, one window at a time ------
+
+MOSAIC_GRID = RasterGrid(0.5, 1000, 9000, width=1100, height=1300)
+TILE = (300, 250)                      # tile block rows, columns: not aligned to the windows
+
+
+def _tile_set(tmp_path, product: str, full: dict) -> list:
+    """Blocks of ``full``'s arrays cut into TILE pieces, saved as the tile tasks save them."""
+    from pipeline.stages.rasters import save_block
+
+    paths = []
+    for r in range(0, MOSAIC_GRID.height, TILE[0]):
+        for c in range(0, MOSAIC_GRID.width, TILE[1]):
+            path = tmp_path / "rasters" / product / f"t_{r}_{c}.npz"
+            save_block(path, row=r, col=c, **{k: v[r:r + TILE[0], c:c + TILE[1]]
+                                              for k, v in full.items()})
+            paths.append(path)
+    return paths
+
+
+def _heights() -> np.ndarray:
+    """Smooth heights with single missing cells, 3 x 3 holes (some across the 512-cell window
+    edges and the tile edges) and two holes too large to fill."""
+    rng = np.random.default_rng(3)
+    rows, cols = np.mgrid[0:MOSAIC_GRID.height, 0:MOSAIC_GRID.width]
+    heights = (30 + 4 * np.sin(cols / 40.0) + 3 * np.cos(rows / 25.0)).astype(np.float32)
+    heights[rng.random(heights.shape) < 0.02] = np.nan
+    for r, c in [(510, 100), (100, 510), (511, 511), (1023, 700), (299, 249), (700, 1022)]:
+        heights[r:r + 3, c:c + 3] = np.nan
+    heights[505:520, 200:215] = np.nan                  # 225 cells across a window edge
+    heights[900:1000, 900:1000] = np.nan
+    return heights
+
+
+def _windowed_budget():
+    """A budget far below the whole raster's DSM arrays, so the mosaic takes several windows."""
+    from pipeline.stages.dsm import DSM_BYTES_PER_CELL
+    from pipeline.stages.rasters import MosaicBudget
+
+    budget = MosaicBudget(16)
+    assert MOSAIC_GRID.width * MOSAIC_GRID.height * DSM_BYTES_PER_CELL > 4 * 16 * 2 ** 20
+    return budget
+
+
+def test_a_dsm_larger_than_its_memory_is_written_in_windows_equal_to_the_whole_raster(
+        tmp_path, monkeypatch):
+    import cv2
+
+    from fusion.dsm import fill_holes, hillshade
+    from pipeline.io.raster_blocks import TileBlocks
+    from pipeline.stages.dsm import write_dsm_mosaic
+
+    heights = _heights()
+    paths = _tile_set(tmp_path, "dsm", {"heights": heights,
+                                        "counts": np.isfinite(heights).astype(np.int32)})
+    read_windows = []
+    original = TileBlocks.read
+    monkeypatch.setattr(TileBlocks, "read",
+                        lambda self, w: read_windows.append(w) or original(self, w))
+    blocks = TileBlocks(paths, {"heights": (np.nan, np.float32, ())}, 2 ** 20)
+    counts = write_dsm_mosaic(tmp_path, blocks, MOSAIC_GRID, 64, "EPSG:32632",
+                              {"D2HC_PRODUCT": "dsm"}, _windowed_budget())
+    assert len(read_windows) == 9 and max(w.height * w.width for w in read_windows) < \
+        heights.size / 2
+
+    filled = fill_holes(heights, 64)                 # the whole-raster reference
+    assert np.isfinite(filled[510:513, 100:103]).all()      # small, across a window edge
+    assert np.isnan(filled[505:520, 200:215]).all()         # too large, across a window edge
+    dsm, grid, _, _ = read_raster(tmp_path / "dsm.tif")
+    assert grid == MOSAIC_GRID and is_valid_cog(tmp_path / "dsm.tif")
+    np.testing.assert_array_equal(dsm, filled)
+    reference = tmp_path / "reference.npy"
+    np.save(reference, filled)
+    assert (tmp_path / "rasters" / "dsm_filled.npy").read_bytes() == reference.read_bytes()
+    shade = cv2.imread(str(tmp_path / "dsm_hillshade.png"), cv2.IMREAD_UNCHANGED)
+    np.testing.assert_array_equal(shade, hillshade(filled, MOSAIC_GRID.cell_m))
+    assert counts == {"cells": int(np.isfinite(filled).sum()),
+                      "filled_cells": int(np.isfinite(filled).sum() - np.isfinite(heights).sum())}
+
+
+def test_an_orthophoto_larger_than_its_memory_is_written_in_windows_equal_to_its_blocks(
+        tmp_path):
+    from pipeline.io.raster_blocks import TileBlocks
+    from pipeline.stages.ortho import write_ortho_mosaic
+
+    rng = np.random.default_rng(4)
+    rgba = rng.integers(0, 256, (*MOSAIC_GRID.shape, 4), dtype=np.uint8)
+    rgba[..., 3] = np.where(rng.random(MOSAIC_GRID.shape) < 0.1, 0, 255)
+    views = rng.integers(0, 9, MOSAIC_GRID.shape).astype(np.uint16)
+    paths = _tile_set(tmp_path, "ortho", {"rgba": rgba, "num_views": views})
+    paths.append(tmp_path / "rasters" / "ortho" / "empty.npz")    # a tile without cells
+    np.savez(paths[-1], row=0, col=0, rgba=np.zeros((0, 0, 4), np.uint8),
+             num_views=np.zeros((0, 0), np.uint16))
+    blocks = TileBlocks(paths, {"rgba": (0, np.uint8, (4,)), "num_views": (0, np.uint16, ())},
+                        2 ** 20)
+    counts = write_ortho_mosaic(tmp_path, blocks, MOSAIC_GRID, None, {"D2HC_PRODUCT": "ortho"},
+                                _windowed_budget())
+    written, grid, _, _ = read_raster(tmp_path / "ortho.tif")
+    assert grid == MOSAIC_GRID and is_valid_cog(tmp_path / "ortho.tif")
+    np.testing.assert_array_equal(written, np.moveaxis(rgba, -1, 0))
+    np.testing.assert_array_equal(np.load(tmp_path / "rasters" / "coverage.npy"), views)
+    assert counts == {"cells": int((rgba[..., 3] > 0).sum())}
+
+
+def test_a_large_rasters_preview_is_the_block_mean_of_its_cells_built_per_window():
+    from pipeline.stages.rasters import PREVIEW_MAX_PX, Preview
+    from tiling.windows import raster_windows
+
+    shape = (2 * PREVIEW_MAX_PX + 5, 700)                 # factor 3, partial blocks at the ends
+    image = np.random.default_rng(5).integers(0, 256, (*shape, 4), dtype=np.uint8)
+    preview = Preview(shape, (4,))
+    for window in raster_windows(shape, 512):
+        preview.add(image[window.slices()], window)
+    f = 3
+    pad = np.zeros((-(-shape[0] // f) * f, -(-shape[1] // f) * f, 4), np.float64)
+    count = np.zeros(pad.shape[:2])
+    pad[:shape[0], :shape[1]], count[:shape[0], :shape[1]] = image, 1
+    sums = pad.reshape(pad.shape[0] // f, f, pad.shape[1] // f, f, 4).sum(axis=(1, 3))
+    cells = count.reshape(count.shape[0] // f, f, count.shape[1] // f, f).sum(axis=(1, 3))
+    expected = np.floor(sums / cells[..., None] + 0.5).astype(np.uint8)
+    result = preview.image()
+    assert result.shape == (1367, 234, 4) and max(result.shape[:2]) <= PREVIEW_MAX_PX
+    np.testing.assert_array_equal(result, expected)
