@@ -9,8 +9,9 @@ of the dsm and ortho tile tasks (``OUT/rasters/<stage>/<tile>.npz`` with ``row``
 the DSM's ``heights`` float32 / ``counts`` int32 or the orthophoto's ``rgba`` (h, w, 4) uint8 /
 ``num_views`` uint16, tiles of ``tile-cells``): smooth heights with roofs in steps of 1/64 m,
 isolated missing cells and 5 x 5 holes (filled) and 100 x 100 ones (left nodata), colours
-from smooth functions. The blocks are ``np.savez_compressed`` (the tasks write them
-uncompressed; the mosaic reads either) so that the set stays small on disk. Then a fresh
+from smooth functions, all repeating every 2500 cells (so alike tiles are computed once). The
+blocks are deflated npz (zlib level 1; the tasks write them uncompressed, the mosaic reads
+either) so that the set stays small on disk. Then a fresh
 process runs the stage's own mosaic (``write_dsm_mosaic`` / ``write_ortho_mosaic`` with
 ``cluster.mosaic_memory_mb`` = ``memory-mb``) and reports its peak resident set (``VmHWM``,
 the whole process: Python, numpy, GDAL included) and the rise over the resident set once the
@@ -26,6 +27,7 @@ import shutil
 import subprocess
 import sys
 import time
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -44,13 +46,18 @@ def _status_mib(field: str) -> float:
     raise RuntimeError(f"/proc/self/status has no {field}")
 
 
+PERIOD = 2500
+"""Every pattern repeats every PERIOD cells, so tiles of a divisor of it are all alike and are
+computed once (the mosaic reads each tile's file all the same)."""
+
+
 def _heights(rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
     """(h, w) float32 heights of raster rows ``rows`` (h, 1) and columns ``cols`` (1, w)."""
-    z = 20.0 + 5.0 * np.sin(cols / 300.0) * np.cos(rows / 230.0)
-    z = z + 8.0 * (((cols // 97) % 5 == 0) & ((rows // 83) % 4 == 0))
+    z = 20.0 + 5.0 * np.sin(cols * (2 * np.pi / 500)) * np.cos(rows * (2 * np.pi / 625))
+    z = z + 8.0 * (((cols // 100) % 5 == 0) & ((rows // 125) % 4 == 0))
     z = np.round(z * 64.0) / 64.0
-    holes = ((cols * 7 + rows * 13) % 997 == 0) | ((cols % 400 < 5) & (rows % 400 < 5)) \
-        | ((cols % 3000 < 100) & (rows % 3000 < 100))
+    holes = (((cols % 250) * 7 + (rows % 250) * 13) % 97 == 0) \
+        | ((cols % 250 < 5) & (rows % 250 < 5)) | ((cols % PERIOD < 100) & (rows % PERIOD < 100))
     return np.where(holes, np.nan, z).astype(np.float32)
 
 
@@ -61,26 +68,40 @@ def _block(product: str, r0: int, c0: int, height: int, width: int) -> dict[str,
         heights = _heights(rows, cols)
         return {"heights": heights, "counts": np.where(np.isnan(heights), 0, 3).astype(np.int32)}
     rgba = np.empty((height, width, 4), np.uint8)
-    for band, (period, phase) in enumerate(((50.0, 0.0), (70.0, 1.0), (90.0, 2.0))):
-        rgba[..., band] = np.round(128 + 100 * np.sin(cols / period + phase)
-                                   * np.cos(rows / (period + 20.0))) // 4 * 4
-    seen = ~((cols % 3000 < 100) & (rows % 3000 < 100))
+    for band, (period, phase) in enumerate(((500, 0.0), (625, 1.0), (1250, 2.0))):
+        rgba[..., band] = np.round(128 + 100 * np.sin(cols * (2 * np.pi / period) + phase)
+                                   * np.cos(rows * (2 * np.pi / period))) // 4 * 4
+    seen = ~((cols % PERIOD < 100) & (rows % PERIOD < 100))
     rgba[..., 3] = np.where(seen, 255, 0)
     rgba[~seen] = 0
-    num_views = np.where(seen, 1 + (cols // 1000 + rows // 1000) % 4, 0).astype(np.uint16)
+    num_views = np.where(seen, 1 + (cols // 625 + rows // 625) % 4, 0).astype(np.uint16)
     return {"rgba": rgba, "num_views": num_views}
+
+
+def _save_block(path: Path, **arrays) -> None:
+    """``np.savez_compressed`` at zlib level 1 (the same members, quicker to write)."""
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED, compresslevel=1) as archive:
+        for name, array in arrays.items():
+            with archive.open(f"{name}.npy", "w", force_zip64=True) as f:
+                np.lib.format.write_array(f, np.asanyarray(array))
 
 
 def write_tile_set(out: Path, product: str, cells: int, tile_cells: int) -> list[Path]:
     """The tile blocks of a ``cells`` x ``cells`` raster for ``product`` under ``out``."""
+    if PERIOD % tile_cells:
+        raise ValueError(f"--tile-cells must divide {PERIOD}, got {tile_cells}")
     folder = out / "rasters" / product
     folder.mkdir(parents=True, exist_ok=True)
+    alike: dict[tuple[int, int, int, int], dict] = {}
     paths = []
     for r0 in range(0, cells, tile_cells):
         for c0 in range(0, cells, tile_cells):
             h, w = min(tile_cells, cells - r0), min(tile_cells, cells - c0)
+            key = (r0 % PERIOD, c0 % PERIOD, h, w)
+            if key not in alike:
+                alike[key] = _block(product, r0, c0, h, w)
             path = folder / f"t_{r0 // tile_cells:03d}_{c0 // tile_cells:03d}.npz"
-            np.savez_compressed(path, row=r0, col=c0, **_block(product, r0, c0, h, w))
+            _save_block(path, row=np.int64(r0), col=np.int64(c0), **alike[key])
             paths.append(path)
     return paths
 
