@@ -3,7 +3,8 @@ then per tile, then the mosaic.
 
 Keys: "gains", tile ids, "mosaic". The gains are estimated once for the scene (so that every
 tile divides out the same gains and tiles match at their borders); a tile task colours each
-filled DSM cell of its core from the views that see it (``fusion.ortho``); the mosaic writes:
+filled DSM cell of its core from the views that see it (``fusion.ortho``); the mosaic writes,
+window by window within ``cluster.mosaic_memory_mb`` (``write_ortho_mosaic``):
 
     OUT/ortho.tif             RGBA uint8 COG on the DSM's grid
     OUT/ortho.png             preview
@@ -22,16 +23,19 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.io.raster_blocks import TileBlocks, npy_windows
 from pipeline.run_folder import (COVERAGE, DSM_FILLED, ORTHO_FILE, ORTHO_GAINS, ORTHO_PREVIEW,
                                  RASTER_DIR, TilePlan, block_name, raster_product_names)
 from pipeline.run_location import run_location
-from pipeline.stages.rasters import (MOSAIC_KEY, block_offset, load_array, mosaic, preview,
-                                     product_tags, raster_keys, raster_plan, save_array,
-                                     save_block, tile_raster)
+from pipeline.stages.rasters import (MOSAIC_KEY, MosaicBudget, Preview, block_offset,
+                                     load_array, mosaic_budget, product_tags, raster_keys,
+                                     raster_plan, save_array, save_block, tile_blocks,
+                                     tile_raster)
 from pipeline.stages.records import PlanContext, RunContext, Task, TaskReport, task_key
 from pipeline.stages.spec import Output, Stage
 from pipeline.stages.worker import run_keyed, worker_scene
 from tiling import assign_views_to_tiles
+from tiling.raster import RasterGrid
 
 log = logging.getLogger("pipeline.stages")
 
@@ -157,24 +161,53 @@ def task(ctx: RunContext, tile_id: str, views: tuple[int, ...], *after) -> TaskR
     return run_keyed("ortho", tile_id, ctx, work)
 
 
+ORTHO_BYTES_PER_CELL = 24
+"""Peak bytes per cell of a window in the orthophoto mosaic: RGBA, coverage, the band-major
+copy the COG takes and the preview's partial sums (measured with tracemalloc, rounded up)."""
+
+
 def mosaic_task(ctx: RunContext, tile_ids: tuple[str, ...], *after) -> TaskReport:
     """Paste the tiles' orthophoto blocks into ``OUT/ortho.tif`` (RGBA), its preview and the
-    coverage map."""
-    from pipeline.image_io import write_png
-    from pipeline.io.geotiff import write_cog
+    coverage map, window by window (``write_ortho_mosaic``)."""
 
     def work(store):
-        tile_plan = raster_plan(ctx)
-        pasted = mosaic(ctx, tile_plan.raster, "ortho", tile_ids,
-                        {"rgba": (0, np.uint8, (4,)), "num_views": (0, np.uint16, ())})
+        raster = raster_plan(ctx).raster
+        budget = mosaic_budget(ctx)
         out = run_location(ctx.out)   # products written locally, uploaded to object storage
-        out.write_with(ORTHO_FILE, write_cog, np.moveaxis(pasted["rgba"], -1, 0), tile_plan.raster,
-                  ctx.products.crs_wkt, tags=product_tags(ctx, "ortho"))
-        out.write_with(ORTHO_PREVIEW, write_png, preview(pasted["rgba"]))
-        save_array(ctx.out, f"{RASTER_DIR}/{COVERAGE}", pasted["num_views"])
-        return {"cells": int((pasted["rgba"][..., 3] > 0).sum())}
+        with (tile_blocks(ctx, "ortho", tile_ids, {"rgba": (0, np.uint8, (4,)),
+                                                   "num_views": (0, np.uint16, ())},
+                          budget) as blocks,
+              out.writing(ORTHO_FILE) as ortho_path, out.writing(ORTHO_PREVIEW) as preview_path,
+              out.writing(f"{RASTER_DIR}/{COVERAGE}") as coverage_path):
+            return write_ortho_mosaic((ortho_path, preview_path, coverage_path), blocks, raster,
+                                      ctx.products.crs_wkt, product_tags(ctx, "ortho"), budget)
 
     return run_keyed("ortho", MOSAIC_KEY, ctx, work)
+
+
+def write_ortho_mosaic(paths: tuple[Path, Path, Path], blocks: TileBlocks, raster: RasterGrid,
+                       crs_wkt: str | None, tags: dict, budget: MosaicBudget) -> dict:
+    """The orthophoto COG, its preview and the coverage ``.npy`` (``paths``: OUT/ortho.tif,
+    OUT/ortho.png, OUT/rasters/coverage.npy or local copies of them) from the tile blocks (``rgba`` (h, w, 4) uint8, ``num_views`` (h, w) uint16), window by window; returns
+    the count of cells with colour."""
+    from pipeline.image_io import write_png
+    from pipeline.io.geotiff import cog_writer
+
+    preview = Preview(raster.shape, (4,))
+    windows = budget.windows(raster.shape, ORTHO_BYTES_PER_CELL, 0, preview.nbytes)
+    ortho_path, preview_path, coverage_path = paths
+    cells = 0
+    with (cog_writer(ortho_path, raster, 4, np.uint8, crs_wkt, tags=tags,
+                     cache_mb=budget.gdal_cache_mb) as cog,
+          npy_windows(coverage_path, raster.shape, np.uint16) as coverage):
+        for window in windows:
+            block = blocks.read(window)
+            cog.write(np.moveaxis(block["rgba"], -1, 0), window)
+            coverage.write(block["num_views"], window)
+            preview.add(block["rgba"], window)
+            cells += int((block["rgba"][..., 3] > 0).sum())
+    write_png(preview_path, preview.image())
+    return {"cells": cells}
 
 
 def verify(run: PlanContext) -> list[Task]:
