@@ -207,8 +207,9 @@ def _tile_set(tmp_path, product: str, full: dict) -> list:
     paths = []
     for r in range(0, MOSAIC_GRID.height, TILE[0]):
         for c in range(0, MOSAIC_GRID.width, TILE[1]):
-            path = tmp_path / "rasters" / product / f"t_{r}_{c}.npz"
-            save_block(path, row=r, col=c, **{k: v[r:r + TILE[0], c:c + TILE[1]]
+            name = f"rasters/{product}/t_{r}_{c}.npz"
+            path = tmp_path / name
+            save_block(tmp_path, name, row=r, col=c, **{k: v[r:r + TILE[0], c:c + TILE[1]]
                                               for k, v in full.items()})
             paths.append(path)
     return paths
