@@ -47,6 +47,7 @@ from pipeline.run_status import stage_totals
 from pipeline.runner import cluster as clusters
 from pipeline.runner.execute import (DependencyFailed, Outcome, Progress, SchedulerLost,
                                      run_in_process, run_on_dask)
+from pipeline.runner.timings import DriverTimes
 from pipeline.scene import Scene
 from pipeline.scene.sizing import describe_sizing, resolve_max_size
 from pipeline.stages.records import PlanContext, RunContext, Task, TaskReport, run_token
@@ -97,6 +98,9 @@ class RunSummary:
     reports: tuple[TaskReport, ...] = field(default=(), repr=False)
     products: tuple[Path, ...] = ()
     """The product files the run folder holds: merged clouds, DSM, orthophoto, report."""
+    driver_s: dict = field(default_factory=dict)
+    """Seconds of the driver's own work by activity (``timings.DriverTimes``): prepare, plan,
+    submit, record, verify_plan and verify (the whole read-back phase of a resume)."""
 
     @property
     def exit_status(self) -> int:
@@ -268,6 +272,7 @@ class _Phases:
         self.reports: list[TaskReport] = []
         self.stats: dict[str, dict] = {}
         self.started = time.time()
+        self.driver_s = DriverTimes()
 
     def _log_task(self, report: TaskReport) -> None:
         """One line of ``OUT/tasks.jsonl`` per finished task (the report's timeline); a line
@@ -295,11 +300,13 @@ class _Phases:
                 outcomes = run_in_process(tasks, bars)
             else:
                 outcomes = run_on_dask(self.client, tasks, bars,
-                                       retries=self.run.ctx.config.cluster.task_retries)
+                                       retries=self.run.ctx.config.cluster.task_retries,
+                                       timings=self.driver_s.seconds)
         finally:
             bars.close()
-        for outcome in outcomes:
-            self._record(outcome)
+        with self.driver_s.timed("record"):
+            for outcome in outcomes:
+                self._record(outcome)
         for stage in {t.stage for t in tasks}:   # from the phase's start to the stage's last task
             last = max(o.finished for o in outcomes if o.task.stage == stage)
             self.stats[stage]["wall_s"] += last - started
@@ -333,8 +340,10 @@ def _verify(phases: _Phases) -> None:
     """On a resume: every stage's ``verify`` drops its keys whose outputs are missing or
     damaged; the tasks some return (reading view chunks back) run here."""
     run = PlanContext(phases.run.store, phases.run.scene, phases.run.ctx, token=run_token())
-    tasks = [t for stage in phases.run.ctx.registry for t in stage.verify(run)]
-    outcomes = phases.execute(tasks, {})
+    with phases.driver_s.timed("verify_plan"):
+        tasks = [t for stage in phases.run.ctx.registry for t in stage.verify(run)]
+    with phases.driver_s.timed("verify"):
+        outcomes = phases.execute(tasks, {})
     damaged = sorted({v for o in outcomes if o.report for v in o.report.failed})
     if damaged:
         log.warning("%d views had missing or corrupt chunks and are redone: %s", len(damaged),
@@ -367,9 +376,10 @@ def _run_stages(phases: _Phases, record_outcome) -> None:
         tasks: list[Task] = []
         for stage in group:
             run.batch = tasks
-            planned = stage.plan(run)
-            if planned:
-                _clear_downstream(store, registry, stage, planned, {s.name for s in group})
+            with phases.driver_s.timed("plan"):
+                planned = stage.plan(run)
+                if planned:
+                    _clear_downstream(store, registry, stage, planned, {s.name for s in group})
             tasks = tasks + planned
         if not tasks:
             continue
@@ -432,7 +442,8 @@ def summarize(run: PreparedRun, phases: _Phases | None, elapsed_s: float,
                       merged=merged, complete=complete, elapsed_s=elapsed_s, scheduler=scheduler,
                       failures=tuple(store.failures()),
                       reports=tuple(phases.reports) if phases else (),
-                      products=tuple(p for p in products if p.is_file()))
+                      products=tuple(p for p in products if p.is_file()),
+                      driver_s=phases.driver_s.rounded() if phases else {})
 
 
 def run_pipeline(scene_path: str | os.PathLike, out: str | os.PathLike, config: RunConfig,
@@ -462,7 +473,11 @@ def run_pipeline(scene_path: str | os.PathLike, out: str | os.PathLike, config: 
 
 def _run_pipeline(scene_path, out, config, restart_from, client, progress, clock, started,
                   registry) -> RunSummary:
+    from pipeline.stages.worker import peak_rss_mb
+
+    prepare_clock = time.perf_counter()
     run = prepare_run(scene_path, out, config, restart_from, registry)
+    prepare_s = time.perf_counter() - prepare_clock
     out = Path(run.ctx.out)
     state = {"state": "running", "pid": os.getpid(), "host": socket.gethostname(),
              "scene": run.ctx.scene_path, "started_unix": started,
@@ -480,6 +495,7 @@ def _run_pipeline(scene_path, out, config, restart_from, client, progress, clock
                 log.warning("cluster.use_gpu: no worker has the resource GPU yet; infer tasks "
                             "wait for one (start workers with --resources GPU=1)")
             phases = _Phases(run, active, progress)
+            phases.driver_s.seconds["prepare"] = prepare_s
             if run.resumed and config.cluster.verify_on_resume:
                 _verify(phases)
 
@@ -500,6 +516,9 @@ def _run_pipeline(scene_path, out, config, restart_from, client, progress, clock
                       "error": f"{type(exc).__name__}: {exc}"})
         raise
     finally:
+        if phases is not None:
+            state.update({"driver_s": phases.driver_s.rounded(),
+                          "driver_peak_rss_mb": round(peak_rss_mb(), 1)})
         _write_run_state(out, state)
 
 

@@ -103,23 +103,27 @@ def run_in_process(tasks: Sequence[Task], progress: Progress | None = None) -> l
 
 
 def run_on_dask(client, tasks: Sequence[Task], progress: Progress | None = None,
-                retries: int = 1) -> list[Outcome]:
+                retries: int = 1, timings: dict | None = None) -> list[Outcome]:
     """Submit ``tasks`` to ``client`` (keys = task keys) and collect them as they complete.
 
     Dependencies are passed as futures, so the scheduler orders the work and moves only the
     small reports. Tasks are not pure (``pure=False``): they write files. On interrupt the
-    futures are cancelled.
+    futures are cancelled. ``timings["submit"]`` (when given) grows by the seconds spent
+    submitting.
     """
     from distributed import as_completed
 
     progress = progress or Progress(_stage_totals(tasks), enabled=False)
     futures, task_of = {}, {}
+    clock = time.perf_counter()
     for task in tasks:
         deps = [futures[d] for d in task.deps if d in futures]
         future = client.submit(task.func, *task.args, *deps, key=task.key, pure=False,
                                resources=task.resources, retries=retries, priority=task.priority)
         futures[task.key] = future
         task_of[future.key] = task
+    if timings is not None:
+        timings["submit"] = timings.get("submit", 0.0) + time.perf_counter() - clock
     outcomes = []
 
     def lost(what: str) -> SchedulerLost:
