@@ -477,6 +477,25 @@ class RunStore:
             raise CorruptChunkError(f"{name} of view {view}: chunk {path} is corrupt ({exc})",
                                     name, int(view), "corrupt") from exc
 
+    def read_views(self, name: str, views) -> np.ndarray:
+        """(len(views), ...) rows ``views`` of array ``name`` in one zarr read (one round trip to
+        zarr's I/O loop, not one per view). CorruptChunkError as ``read``: a missing chunk is
+        found by its file, a damaged one by reading the views one by one."""
+        if name not in {a.name for a in self.registry.arrays}:
+            raise ValueError(f"unknown array {name!r}")
+        views = [int(v) for v in views]
+        for v in views:
+            if not 0 <= v < self.shape[0]:
+                raise IndexError(f"read({name}): view {v} out of range 0..{self.shape[0] - 1}")
+            if not self._chunk_path(name, v).exists():
+                return self.read(name, v)       # raises, naming the missing chunk
+        try:
+            return self._array(name).get_orthogonal_selection((np.asarray(views, np.int64),))
+        except (ValueError, RuntimeError):
+            for v in views:
+                self.read(name, v)              # raises, naming the damaged chunk
+            raise
+
     def read_view(self, stage: str, view: int) -> dict[str, np.ndarray]:
         """All arrays a view stage wrote for ``view``, by name."""
         return {a.name: self.read(a.name, view) for a in self._stage_arrays(stage)}

@@ -15,6 +15,7 @@ import time
 from pipeline.disk import is_disk_error
 from pipeline.stages.records import PlanContext, RunContext, Task, TaskReport, batches, task_key
 from pipeline.stages.spec import ArraySpec, Stage
+from pipeline.stages.verify import verify_views
 from pipeline.stages.worker import task_report, worker_estimator, worker_scene
 
 log = logging.getLogger("pipeline.stages")
@@ -61,26 +62,6 @@ def task(ctx: RunContext, views: tuple[int, ...], *after) -> TaskReport:
         view_clock = time.perf_counter()
     return task_report("infer", f"infer-{views[0]}", started, clock, computed=tuple(computed),
                        skipped=tuple(skipped), failed=tuple(failed))
-
-
-# --- verify: shared by the stages keyed by view --------------------------------------------
-def verify_task(ctx: RunContext, stage: str, views: tuple[int, ...], *after) -> TaskReport:
-    """Read back the chunks of ``views`` marked done in ``stage``; damaged views lose their
-    marker (reported as failed) and are redone by the plan that follows."""
-    started, clock = time.time(), time.perf_counter()
-    store = ctx.store()
-    damaged = tuple(v for v in views if not store.is_done(stage, v, verify=True))
-    ok = tuple(v for v in views if v not in damaged)
-    return task_report(f"verify_{stage}", f"verify-{stage}-{views[0]}", started, clock,
-                       computed=ok, failed=damaged)
-
-
-def verify_views(run: PlanContext, stage: str, views_per_task: int = 64) -> list[Task]:
-    """Tasks reading back the chunks of the views ``stage`` has done (a damaged view loses its
-    marker and is redone): the ``verify`` of the stages keyed by view."""
-    return [Task(task_key(f"verify_{stage}", b[0], run.token), f"verify_{stage}", b,
-                 verify_task, (run.ctx, stage, b))
-            for b in batches(run.store.done_keys(stage), views_per_task)]
 
 
 def verify(run: PlanContext) -> list[Task]:

@@ -119,7 +119,7 @@ def ortho_view_sets(ctx: RunContext, store, scene, plan: TilePlan) -> dict[str, 
     depths = [scene.views[v].depth_max or 0.0 for v in plan.views]
     margin = (2 * plan.raster.cell_m
               + 2 * ctx.config.ortho.depth_tolerance * max(depths, default=0.0))
-    bounds = np.stack([store.read("ground_bounds", v) for v in plan.views])
+    bounds = store.read_views("ground_bounds", plan.views).reshape(-1, 4)
     assignment = assign_views_to_tiles(dataclasses.replace(plan.grid, halo_m=margin), bounds)
     return {t.id: tuple(int(plan.views[i]) for i in assignment.views_of_tile(t.index))
             for t in plan.tiles}

@@ -55,9 +55,8 @@ def _view_depths(store, scene, views) -> list[float | None]:
 def make_tile_plan(ctx: RunContext, store) -> TilePlan:
     """The tile plan of the views the filter stage holds (their bounds and point counts)."""
     views = store.done_keys("filter")
-    bounds = np.stack([store.read("ground_bounds", v) for v in views]) if views \
-        else np.zeros((0, 4))
-    counts = np.array([int(store.read("num_points", v)) for v in views], dtype=np.int64)
+    bounds = store.read_views("ground_bounds", views).reshape(-1, 4)     # one read each
+    counts = store.read_views("num_points", views).astype(np.int64).reshape(-1)
     # views whose filter kept no point have no bounds (NaN): they shape no tile
     with_points = (counts > 0) & np.isfinite(bounds).all(axis=1)
     if not with_points.any():
