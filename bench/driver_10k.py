@@ -10,6 +10,8 @@ filter chunks and done markers, as if computed):
 * tile plan: ``make_tile_plan`` (reads every filtered view's bounds, counts and depth);
 * verify: a resume's read-back of every done view's chunks (``infer`` + ``filter`` ``verify``
   tasks, run here one after another: divide by the task slots for a cluster);
+* before: the tile plan's reads and the read-back done a view and an array at a time (as
+  before ``RunStore.read_views``), timed on ``SAMPLE`` views and scaled to all;
 * submit: the fresh store's infer + filter tasks, their work replaced by a no-op, submitted to
   a scheduler process with ``--workers`` workers: seconds to submit, seconds until all came
   back, and the scheduler's peak RSS.
@@ -45,6 +47,10 @@ from pipeline.stages import filter as filter_stage  # noqa: E402
 from pipeline.stages import infer as infer_stage  # noqa: E402
 from pipeline.stages.records import PlanContext, TaskReport, run_token  # noqa: E402
 from pipeline.stages.tile import make_tile_plan  # noqa: E402
+
+
+SAMPLE = 500
+"""Views the per-view ("before") reads are timed on; scaled to all views."""
 
 
 def fill_store(store, scene) -> None:
@@ -105,6 +111,16 @@ def measure(views: int, work: Path, workers: int) -> dict:
     verify = infer_stage.verify(run) + filter_stage.verify(run)
     row["verify_wall_s"], row["verify_cpu_s"], outcomes = clocked(lambda: run_in_process(verify))
     assert all(o.error is None and not o.report.failed for o in outcomes)
+    # before: a read per view and array, on the first SAMPLE views, scaled to all of them
+    sample = list(range(min(SAMPLE, views)))
+    store = prepared.store
+    wall, _, _ = clocked(lambda: [store.read(n, v) for n in ("ground_bounds", "num_points")
+                                  for v in sample])
+    row["per_view_bounds_s"] = wall * views / len(sample)
+    wall, cpu, _ = clocked(lambda: [store.is_done(stage, v, verify=True)
+                                    for stage in ("infer", "filter") for v in sample])
+    row["per_view_verify_s"], row["per_view_verify_cpu_s"] = (wall * views / len(sample),
+                                                              cpu * views / len(sample))
 
     cluster = Cluster(workers, work / "cluster")
     try:
@@ -135,13 +151,15 @@ def main() -> None:
     for views in sorted(args.views):
         rows.append(measure(views, args.work, args.workers))
         print(rows[-1], flush=True)
-    print("| views | tasks | prepare s | plan (fresh) s | plan (half done) s | tile plan s | "
-          "verify s (CPU s) | submit s | all back s | scheduler RSS MiB | driver RSS MiB |")
+    print("| views | tasks | prepare s | plan (fresh) s | plan (half done) s | tile plan s "
+          "(per-view reads) | verify s, CPU s (per-view reads) | submit s | all back s "
+          "| scheduler RSS MiB | driver RSS MiB |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['views']} | {r['tasks']} | {r['prepare_s']:.2f} | {r['plan_fresh_s']:.2f} | "
-              f"{r['plan_half_s']:.2f} | {r['tile_plan_s']:.2f} | {r['verify_wall_s']:.1f} "
-              f"({r['verify_cpu_s']:.1f}) | {r['submit_s']:.2f} | {r['all_done_s']:.1f} | "
+              f"{r['plan_half_s']:.2f} | {r['tile_plan_s']:.2f} ({r['per_view_bounds_s']:.1f}) | "
+              f"{r['verify_wall_s']:.1f}, {r['verify_cpu_s']:.1f} ({r['per_view_verify_s']:.1f}, "
+              f"{r['per_view_verify_cpu_s']:.1f}) | {r['submit_s']:.2f} | {r['all_done_s']:.1f} | "
               f"{r['scheduler_rss_mb']:.0f} | {r['driver_rss_mb']:.0f} |")
     if not args.keep:
         shutil.rmtree(args.work, ignore_errors=True)

@@ -77,6 +77,7 @@ class Cluster:
             start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
             for _ in range(workers)]
         self.groups = [self.scheduler.pid] + [w.pid for w in self.workers]
+        self.drivers: list[subprocess.Popen] = []
         from distributed import Client
 
         with Client(self.address, timeout=60) as client:
@@ -91,14 +92,15 @@ class Cluster:
         proc = subprocess.Popen(command, start_new_session=True, stdout=subprocess.DEVNULL,
                                 stderr=subprocess.PIPE)
         self.groups.append(proc.pid)
+        self.drivers.append(proc)
         return proc
 
     def kill(self) -> None:
         """SIGKILL every group (driver, scheduler, workers) and wait until they are gone."""
         for group in self.groups:
             with_suppress_lookup(os.killpg, group, signal.SIGKILL)
-        for p in [self.scheduler, *self.workers]:
-            p.wait()
+        for p in [self.scheduler, *self.workers, *self.drivers]:
+            p.wait()        # reaped: a zombie driver would hold the run folder
         deadline = time.monotonic() + 10
         for group in self.groups:
             while time.monotonic() < deadline:
@@ -195,6 +197,7 @@ def main() -> None:
             write_grid_survey(scene, views, (width, height))
             print(f"  wrote {views} views in {time.perf_counter() - clock:.1f} s")
         row = {"views": views, **undisturbed(scene, args.work / "ref", args.workers, args.work)}
+        print(json.dumps(row), flush=True)
         if not args.no_kill:
             row.update(killed_and_resumed(scene, args.work / "resumed", views, args.workers,
                                           args.work))

@@ -15,14 +15,15 @@ from pipeline.stages.records import PlanContext, RunContext, Task, TaskReport, b
 from pipeline.stages.worker import task_report
 from pipeline.store import CorruptChunkError
 
-MAX_VIEWS_PER_TASK = 1024
-"""At most this many views read back per verify task (one zarr read per array of the stage)."""
+MAX_VIEWS_PER_TASK = 256
+"""At most this many views read back per verify task (one zarr read per array of the stage;
+small enough that a resume of a few thousand views keeps every worker busy)."""
 BYTES_PER_TASK = 64 << 20
 """And at most this many bytes of one (H, W) float32 array's views at once."""
 
 
 def views_per_task(height: int, width: int) -> int:
-    """Views per verify task for (H, W) views: ``BYTES_PER_TASK`` of float32, 1..1024."""
+    """Views per verify task for (H, W) views: ``BYTES_PER_TASK`` of float32, 1..256."""
     return max(1, min(MAX_VIEWS_PER_TASK, BYTES_PER_TASK // (4 * height * width)))
 
 

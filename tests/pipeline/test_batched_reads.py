@@ -64,6 +64,6 @@ def test_batched_verify_drops_exactly_the_damaged_views(tmp_path):
 
 
 def test_verify_tasks_hold_a_bounded_number_of_bytes():
-    assert views_per_task(24, 32) == 1024
+    assert views_per_task(24, 32) == 256
     assert views_per_task(576, 768) == 37          # 64 MiB of float32 (H, W) views
     assert views_per_task(8000, 8000) == 1
