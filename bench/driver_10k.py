@@ -13,8 +13,8 @@ filter chunks and done markers, as if computed):
 * before: the tile plan's reads and the read-back done a view and an array at a time (as
   before ``RunStore.read_views``), timed on ``SAMPLE`` views and scaled to all;
 * submit: the fresh store's infer + filter tasks, their work replaced by a no-op, submitted to
-  a scheduler process with ``--workers`` workers: seconds to submit, seconds until all came
-  back, and the scheduler's peak RSS.
+  a scheduler process with ``--workers`` workers as ``run_on_dask`` does: seconds to submit,
+  and the scheduler's peak RSS once it holds them all (then they are cancelled).
 
 The driver's peak RSS (this process, which also fills the store) is printed last. CPU
 seconds and wall seconds; a shared machine makes wall times noisy: compare ratios.
@@ -42,7 +42,7 @@ from scale_10k import SETTINGS, Cluster, vm_hwm_mb  # noqa: E402
 
 from pipeline.config import load_run_config  # noqa: E402
 from pipeline.runner.driver import prepare_run  # noqa: E402
-from pipeline.runner.execute import run_in_process, run_on_dask  # noqa: E402
+from pipeline.runner.execute import run_in_process  # noqa: E402
 from pipeline.stages import filter as filter_stage  # noqa: E402
 from pipeline.stages import infer as infer_stage  # noqa: E402
 from pipeline.stages.records import PlanContext, TaskReport, run_token  # noqa: E402
@@ -65,9 +65,11 @@ def fill_store(store, scene) -> None:
               "num_points": np.full(num_views, height * width, np.int64)}
     for name, value in arrays.items():
         store._array(name)[:] = value      # one write per array (a bench shortcut)
-    for v in range(num_views):
-        store.mark_done("infer", v)
-        store.mark_done("filter", v, {"median_depth": HEIGHT_M, "label": scene.views[v].name})
+    for stage in ("infer", "filter"):   # the markers mark_done writes, less its atomic rename
+        store.mark_done(stage, 0, {"median_depth": HEIGHT_M})
+        text = store._marker("done", stage, 0).read_text()
+        for v in range(1, num_views):
+            store._marker("done", stage, v).write_text(text.replace('"key": 0', f'"key": {v}'))
 
 
 def noop(*args):
@@ -128,10 +130,15 @@ def measure(views: int, work: Path, workers: int) -> dict:
 
         with Client(cluster.address) as client:
             tasks = [dataclasses.replace(t, func=noop, args=()) for t in fresh]
-            timings: dict = {}
-            row["all_done_s"], _, _ = clocked(lambda: run_on_dask(client, tasks, timings=timings))
-            row["submit_s"] = timings["submit"]
+            futures, clock = {}, time.perf_counter()
+            for t in tasks:                 # as run_on_dask submits
+                deps = [futures[d] for d in t.deps if d in futures]
+                futures[t.key] = client.submit(noop, *deps, key=t.key, pure=False,
+                                               priority=t.priority, retries=1)
+            row["submit_s"] = time.perf_counter() - clock
+            client.run_on_scheduler(lambda: None)   # every submission has arrived
             row["scheduler_rss_mb"] = vm_hwm_mb(cluster.scheduler.pid)
+            client.cancel(list(futures.values()))
     finally:
         cluster.kill()
     row["driver_rss_mb"] = vm_hwm_mb(os.getpid())
@@ -152,14 +159,14 @@ def main() -> None:
         rows.append(measure(views, args.work, args.workers))
         print(rows[-1], flush=True)
     print("| views | tasks | prepare s | plan (fresh) s | plan (half done) s | tile plan s "
-          "(per-view reads) | verify s, CPU s (per-view reads) | submit s | all back s "
+          "(per-view reads) | verify s, CPU s (per-view reads) | submit s "
           "| scheduler RSS MiB | driver RSS MiB |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['views']} | {r['tasks']} | {r['prepare_s']:.2f} | {r['plan_fresh_s']:.2f} | "
               f"{r['plan_half_s']:.2f} | {r['tile_plan_s']:.2f} ({r['per_view_bounds_s']:.1f}) | "
               f"{r['verify_wall_s']:.1f}, {r['verify_cpu_s']:.1f} ({r['per_view_verify_s']:.1f}, "
-              f"{r['per_view_verify_cpu_s']:.1f}) | {r['submit_s']:.2f} | {r['all_done_s']:.1f} | "
+              f"{r['per_view_verify_cpu_s']:.1f}) | {r['submit_s']:.2f} | "
               f"{r['scheduler_rss_mb']:.0f} | {r['driver_rss_mb']:.0f} |")
     if not args.keep:
         shutil.rmtree(args.work, ignore_errors=True)
