@@ -47,6 +47,7 @@ from pipeline.run_status import stage_totals
 from pipeline.runner import cluster as clusters
 from pipeline.runner.execute import (DependencyFailed, Outcome, Progress, SchedulerLost,
                                      run_in_process, run_on_dask)
+from pipeline.runner.timings import DriverTimes
 from pipeline.scene import Scene
 from pipeline.scene.sizing import describe_sizing, resolve_max_size
 from pipeline.stages.records import PlanContext, RunContext, Task, TaskReport, run_token
@@ -98,6 +99,9 @@ class RunSummary:
     reports: tuple[TaskReport, ...] = field(default=(), repr=False)
     products: tuple[Path | str, ...] = ()
     """The product files the run folder holds: merged clouds, DSM, orthophoto, report."""
+    driver_s: dict = field(default_factory=dict)
+    """Seconds of the driver's own work by activity (``timings.DriverTimes``): prepare, plan,
+    submit, record, verify_plan and verify (the whole read-back phase of a resume)."""
 
     @property
     def exit_status(self) -> int:
@@ -270,6 +274,7 @@ class _Phases:
         self.stats: dict[str, dict] = {}
         self.started = time.time()
         self.task_log = _TaskLog(run_location(run.ctx.out))
+        self.driver_s = DriverTimes()
 
     def _log_task(self, report: TaskReport) -> None:
         """One line of ``OUT/tasks.jsonl`` per finished task (the report's timeline)."""
@@ -291,12 +296,14 @@ class _Phases:
                 outcomes = run_in_process(tasks, bars)
             else:
                 outcomes = run_on_dask(self.client, tasks, bars,
-                                       retries=self.run.ctx.config.cluster.task_retries)
+                                       retries=self.run.ctx.config.cluster.task_retries,
+                                       timings=self.driver_s.seconds)
         finally:
             bars.close()
         try:
-            for outcome in outcomes:
-                self._record(outcome)
+            with self.driver_s.timed("record"):
+                for outcome in outcomes:
+                    self._record(outcome)
         finally:
             self.task_log.flush()
         for stage in {t.stage for t in tasks}:   # from the phase's start to the stage's last task
@@ -373,8 +380,10 @@ def _verify(phases: _Phases) -> None:
     """On a resume: every stage's ``verify`` drops its keys whose outputs are missing or
     damaged; the tasks some return (reading view chunks back) run here."""
     run = PlanContext(phases.run.store, phases.run.scene, phases.run.ctx, token=run_token())
-    tasks = [t for stage in phases.run.ctx.registry for t in stage.verify(run)]
-    outcomes = phases.execute(tasks, {})
+    with phases.driver_s.timed("verify_plan"):
+        tasks = [t for stage in phases.run.ctx.registry for t in stage.verify(run)]
+    with phases.driver_s.timed("verify"):
+        outcomes = phases.execute(tasks, {})
     damaged = sorted({v for o in outcomes if o.report for v in o.report.failed})
     if damaged:
         log.warning("%d views had missing or corrupt chunks and are redone: %s", len(damaged),
@@ -407,9 +416,10 @@ def _run_stages(phases: _Phases, record_outcome) -> None:
         tasks: list[Task] = []
         for stage in group:
             run.batch = tasks
-            planned = stage.plan(run)
-            if planned:
-                _clear_downstream(store, registry, stage, planned, {s.name for s in group})
+            with phases.driver_s.timed("plan"):
+                planned = stage.plan(run)
+                if planned:
+                    _clear_downstream(store, registry, stage, planned, {s.name for s in group})
             tasks = tasks + planned
         if not tasks:
             continue
@@ -474,7 +484,8 @@ def summarize(run: PreparedRun, phases: _Phases | None, elapsed_s: float,
                       elapsed_s=elapsed_s, scheduler=scheduler,
                       failures=tuple(store.failures()),
                       reports=tuple(phases.reports) if phases else (),
-                      products=tuple(products))
+                      products=tuple(products),
+                      driver_s=phases.driver_s.rounded() if phases else {})
 
 
 def _in_folder(location: RunLocation, name: str) -> Path | str:
@@ -511,7 +522,11 @@ def run_pipeline(scene_path: str | os.PathLike, out: str | os.PathLike, config: 
 
 def _run_pipeline(scene_path, out, config, restart_from, client, progress, clock, started,
                   registry) -> RunSummary:
+    from pipeline.stages.worker import peak_rss_mb
+
+    prepare_clock = time.perf_counter()
     run = prepare_run(scene_path, out, config, restart_from, registry)
+    prepare_s = time.perf_counter() - prepare_clock
     out = run_location(run.ctx.out)
     state = {"state": "running", "pid": os.getpid(), "host": socket.gethostname(),
              "scene": run.ctx.scene_path, "started_unix": started,
@@ -529,6 +544,7 @@ def _run_pipeline(scene_path, out, config, restart_from, client, progress, clock
                 log.warning("cluster.use_gpu: no worker has the resource GPU yet; infer tasks "
                             "wait for one (start workers with --resources GPU=1)")
             phases = _Phases(run, active, progress)
+            phases.driver_s.seconds["prepare"] = prepare_s
             if run.resumed and config.cluster.verify_on_resume:
                 _verify(phases)
 
@@ -549,6 +565,9 @@ def _run_pipeline(scene_path, out, config, restart_from, client, progress, clock
                       "error": f"{type(exc).__name__}: {exc}"})
         raise
     finally:
+        if phases is not None:
+            state.update({"driver_s": phases.driver_s.rounded(),
+                          "driver_peak_rss_mb": round(peak_rss_mb(), 1)})
         _write_run_state(out, state)
 
 
