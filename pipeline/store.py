@@ -556,13 +556,13 @@ class RunStore:
         for v in views:
             if not 0 <= v < self.shape[0]:
                 raise IndexError(f"read({name}): view {v} out of range 0..{self.shape[0] - 1}")
-            if not self._chunk_path(name, v).exists():
+            if self.location.is_local and not self._chunk_path(name, v).exists():
                 return self.read(name, v)       # raises, naming the missing chunk
         try:
             return self._array(name).get_orthogonal_selection((np.asarray(views, np.int64),))
-        except (ValueError, RuntimeError):
+        except (_MissingChunk, ValueError, RuntimeError):  # missing (object storage) or damaged
             for v in views:
-                self.read(name, v)              # raises, naming the damaged chunk
+                self.read(name, v)              # raises, naming the chunk
             raise
 
     def read_view(self, stage: str, view: int) -> dict[str, np.ndarray]:
