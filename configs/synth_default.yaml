@@ -70,6 +70,12 @@ exposure_jitter: [0.02, 0.08]
 white_balance_jitter: [0.0, 0.03]
 # Standard deviation of the sensor noise in 8-bit levels.
 noise_std_dn: [0.5, 4.0]
+# Multiplier on every texture's deviation from its mean colour (< 1: low contrast).
+texture_contrast: [1.0, 1.0]
+# Amplitude of an extra multiplicative 1/f noise on every texture (photograph-like statistics).
+photo_detail: [0.0, 0.0]
+# Share of the open ground covered by crop rows (a periodic, repetitive pattern).
+crop_share: [0.25, 0.25]
 # Colour rays per pixel along each axis (anti-aliasing); depth always uses the centre ray.
 supersample: 2
 # Side of each material's periodic texture tile (a power of two).

@@ -1,4 +1,4 @@
-"""``d2hc synth OUT --views N --size WxH --seed S``: a procedural aerial survey with exact
+"""``d2hc synth OUT --views N --size WxH --seed S [--style NAME]``: a procedural aerial survey with exact
 ground truth, written in the BlendedMVS layout (see ``pipeline.synth.writer``)."""
 
 from __future__ import annotations
@@ -8,7 +8,7 @@ import time
 from pathlib import Path
 
 from configs.loader import apply_overrides
-from pipeline.synth.config import load_synth_config
+from pipeline.synth.config import load_style, load_synth_config, style_names
 from pipeline.synth.writer import META_FILE, synthesize_scene
 
 
@@ -27,7 +27,10 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.exists() and any(out.iterdir()) and not args.overwrite:
         raise ValueError(f"{out}: folder is not empty (pass --overwrite to replace a scene)")
-    config = apply_overrides(load_synth_config(args.config), args.set)
+    if args.style is not None and args.config is not None:
+        raise ValueError("give --style or --config, not both (--set applies on top of either)")
+    base = load_style(args.style) if args.style is not None else load_synth_config(args.config)
+    config = apply_overrides(base, args.set)
     start = time.perf_counter()
     synthesize_scene(out, args.views, args.size, args.seed, config)
     print(f"wrote {args.views} views of {args.size[0]}x{args.size[1]} to {out} "
@@ -47,6 +50,9 @@ def register(subparsers) -> None:
     parser.add_argument("--config", default=None,
                         help="YAML file of SynthConfig ranges (default: built-in defaults, "
                              "see configs/synth_default.yaml)")
+    parser.add_argument("--style", default=None, choices=["default", *style_names()],
+                        help="a survey style: configs/synth_styles/STYLE.yaml (roles.yaml there "
+                             "says which styles tune settings and which are held out)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override one config field, e.g. --set altitude_m=[80,120]")
     parser.add_argument("--overwrite", action="store_true",

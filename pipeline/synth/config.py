@@ -14,6 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
+import yaml
+
+from configs import PRESET_DIR
 from configs.loader import ConfigError, load_yaml
 
 Range = tuple[float, float]
@@ -100,6 +103,14 @@ class SynthConfig:
     """Standard deviation of the per-view, per-channel relative gain."""
     noise_std_dn: Range = (0.5, 4.0)
     """Standard deviation of the sensor noise in 8-bit levels."""
+    texture_contrast: Range = (1.0, 1.0)
+    """Multiplier on every texture's deviation from its mean colour (< 1: low-contrast
+    surfaces such as hazy, overcast or uniform materials)."""
+    photo_detail: Range = (0.0, 0.0)
+    """Amplitude of an extra multiplicative 1/f noise (two texels to the tile's period) on every
+    texture: the scale-free statistics of photographs instead of patterned materials."""
+    crop_share: Range = (0.25, 0.25)
+    """Share of the open ground covered by crop rows (a periodic, repetitive pattern)."""
 
     # Fixed settings (not sampled).
     supersample: int = 2
@@ -203,6 +214,10 @@ class SceneParams:
     noise_std_dn: float
     flight_heading_deg: float
     """Direction of the flight lines, counter-clockwise from the world x axis."""
+    # Drawn after the fields above, so that adding them left every older field's draw as it was.
+    texture_contrast: float = 1.0
+    photo_detail: float = 0.0
+    crop_share: float = 0.25
 
 
 # Ranges that stay ranges per scene: every building / tree draws its own value inside them.
@@ -226,3 +241,36 @@ def sample_scene_params(config: SynthConfig, rng: np.random.Generator) -> SceneP
 def load_synth_config(path: str | Path | None) -> SynthConfig:
     """The config in YAML file ``path`` (defaults for missing keys), or the defaults for None."""
     return SynthConfig() if path is None else load_yaml(SynthConfig, path)
+
+
+STYLE_DIR = PRESET_DIR / "synth_styles"
+"""Survey styles: ``NAME.yaml`` overrides some ranges of the defaults; ``roles.yaml`` says which
+styles tune settings and which are held out (never used to choose one)."""
+
+
+def style_names() -> list[str]:
+    """The styles under ``STYLE_DIR``, sorted."""
+    return sorted(p.stem for p in STYLE_DIR.glob("*.yaml") if p.stem != "roles")
+
+
+def style_roles() -> dict[str, list[str]]:
+    """``{"tuning": [...], "held_out": [...]}`` from ``roles.yaml``; ConfigError when a style
+    has no role, two roles, or a role names no style file."""
+    roles = yaml.safe_load((STYLE_DIR / "roles.yaml").read_text())
+    if not isinstance(roles, dict) or set(roles) != {"tuning", "held_out"}:
+        raise ConfigError(f"{STYLE_DIR / 'roles.yaml'}: expected the keys tuning and held_out")
+    listed = [name for names in roles.values() for name in names]
+    if sorted(listed) != style_names():
+        raise ConfigError(f"{STYLE_DIR / 'roles.yaml'}: roles {sorted(listed)} must name each of "
+                          f"the styles {style_names()} once")
+    return {key: list(names) for key, names in roles.items()}
+
+
+def load_style(name: str) -> SynthConfig:
+    """The ``SynthConfig`` of style ``name`` ("default": the built-in defaults)."""
+    if name == "default":
+        return SynthConfig()
+    if name not in style_names():
+        raise ConfigError(f"unknown synth style {name!r}; expected default or one of "
+                          f"{style_names()}")
+    return load_yaml(SynthConfig, STYLE_DIR / f"{name}.yaml")

@@ -202,9 +202,22 @@ def _trunk(m: _TileMaker) -> np.ndarray:
     return m.color([(90, 70, 50), (110, 95, 80)]) * (1 + 0.25 * bark)[..., None]
 
 
+def restyle(tile: np.ndarray, contrast: float, photo: np.ndarray | None) -> np.ndarray:
+    """(n, n, 3) ``tile`` with its deviation from its mean colour scaled by ``contrast``, then
+    multiplied by ``photo`` ((n, n, 1) around 1) when given; unchanged for (1, None)."""
+    if contrast != 1.0:
+        mean = tile.mean(axis=(0, 1), keepdims=True)
+        tile = mean + contrast * (tile - mean)
+    return tile if photo is None else tile * photo
+
+
 def build_materials(rng: np.random.Generator, tile_px: int, texel_m: float,
-                    texture_scale: float, palette_jitter: float) -> MaterialLibrary:
-    """All ``NUM_TEXTURES`` textures of one scene, each a (tile_px, tile_px) tile of ``texel_m``."""
+                    texture_scale: float, palette_jitter: float, texture_contrast: float = 1.0,
+                    photo_detail: float = 0.0) -> MaterialLibrary:
+    """All ``NUM_TEXTURES`` textures of one scene, each a (tile_px, tile_px) tile of ``texel_m``.
+
+    ``texture_contrast`` and ``photo_detail`` restyle every tile (``restyle``; the defaults
+    leave the tiles and the draws from ``rng`` as they were)."""
     m = _TileMaker(rng, tile_px, texel_m, texture_scale, palette_jitter)
     builders = {
         GRASS: _grass, SOIL: _soil, CROP: _crop, ASPHALT: _asphalt,
@@ -221,6 +234,11 @@ def build_materials(rng: np.random.Generator, tile_px: int, texel_m: float,
     tiles = []
     for tex_id in range(NUM_TEXTURES):
         amount = SOIL_DETAIL if tex_id == SOIL else DETAIL
-        tile = np.clip(builders[tex_id](m) * m.detail(amount), 0.0, 1.0).astype(np.float32)
+        tile = builders[tex_id](m) * m.detail(amount)
+        photo = None
+        if photo_detail > 0:   # scale-free 1/f field, log-normal so it stays positive
+            photo = np.exp(photo_detail * m.noise(0.0, m.period, slope=1.0))[..., None]
+        tile = restyle(tile, texture_contrast, photo)
+        tile = np.clip(tile, 0.0, 1.0).astype(np.float32)
         tiles.append(MipTexture.from_tile(tile, texel_m))
     return MaterialLibrary(tuple(tiles))

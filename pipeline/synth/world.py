@@ -163,7 +163,7 @@ def _make_maps(params: SceneParams, bounds: np.ndarray, rng: np.random.Generator
     urban = _smooth_mask(fields[0], params.urban_share)
     forest = _smooth_mask(fields[1], params.forest_share) * (1.0 - urban)
     soil = _smooth_mask(fields[2], 0.3, softness=0.6)
-    crop = _smooth_mask(fields[3], 0.25, softness=0.2) * (1.0 - urban)
+    crop = _smooth_mask(fields[3], params.crop_share, softness=0.2) * (1.0 - urban)
     brightness = 1.0 + 0.12 * fields[4]
     origin = (float(bounds[0]), float(bounds[1]))
     return (MacroMap(np.stack([urban, forest], -1).astype(np.float32), origin, cell),
@@ -209,7 +209,8 @@ def build_world(params: SceneParams, cameras: list[Camera], config: SynthConfig,
     nearest = max(0.2 * alt, alt - max(tops))
     texel = max(MIN_TEXEL_M, 0.5 * nearest / (f * config.supersample))
     materials = build_materials(rng, config.texture_tile_px, texel, params.texture_scale,
-                                params.palette_jitter)
+                                params.palette_jitter, params.texture_contrast,
+                                params.photo_detail)
 
     elev, azim = np.radians(params.sun_elevation_deg), np.radians(params.sun_azimuth_deg)
     sun = np.array([np.cos(elev) * np.cos(azim), np.cos(elev) * np.sin(azim), np.sin(elev)])
