@@ -121,6 +121,17 @@ filter:
   fixed_rel_depth_thresh: 0.01
   # Fixed check: keep pixels consistent in at least this many neighbours.
   fixed_min_views: 3
+  # Adaptive check (tolerances from each view's depth uncertainty, fusion/consistency.py):
+  # tolerated relative depth disagreement, in the pixel's hypothesis steps at probability 1.
+  adaptive_sigma_steps: 2.0
+  # The tolerance grows as probability ** -this (0: probability unused).
+  adaptive_prob_power: 0.5
+  # A consistent neighbour also reprojects within this many pixels.
+  adaptive_max_reproj_px: 1.0
+  # A consistent neighbour counts min(1, parallax * tolerance / this); 0: each counts 1.
+  adaptive_parallax_px: 0.0
+  # Keep pixels whose consistent neighbours count at least this.
+  adaptive_min_support: 2.0
   # Read a neighbour's depth at a reprojected point from the nearest pixel, or bilinear.
   sampling: bilinear
   # Bilinear sampling uses only the pixels within this relative depth of the point's own depth.

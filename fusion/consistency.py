@@ -25,6 +25,15 @@ Three checks, each combined with the probability threshold ``prob_thresh`` (phi)
     the loosest level (``levels_max``).
 ``fixed`` (MVSNet and most others): consistent when ``xi_p < fixed_pixel_thresh_px`` and
     ``xi_d < fixed_rel_depth_thresh``; keep when at least ``fixed_min_views`` are consistent.
+``adaptive`` (tolerances from each view's depth uncertainty, ``fusion.uncertainty``): a pixel
+    of relative hypothesis step r and probability p tolerates a relative depth disagreement
+    ``t = adaptive_sigma_steps * r * max(p, 0.05) ** -adaptive_prob_power``; neighbour j is
+    consistent when ``xi_d < t`` and ``xi_p < adaptive_max_reproj_px``, and then counts
+    ``w_ij = min(1, parallax_ij * t / adaptive_parallax_px)`` (parallax_ij: reference pixels per
+    unit of relative depth disagreement, from the baseline to j; 1 when adaptive_parallax_px is
+    0); keep when ``sum_j w_ij >= adaptive_min_support``. The view's relative step map comes
+    with the call (``ref_rel_step``), so the tolerance follows the depth range, D, the pixel's
+    depth and its confidence rather than one constant per scene.
 
 For every check the fused depth of a kept pixel is the mean of its own depth and its consistent
 neighbours' reprojected depths, and ``c_geo`` (with ``dynamic_lambda``) is reported as a
@@ -44,6 +53,7 @@ from typing import Literal
 import torch
 
 from fusion.reprojection import Neighbours, Pixels, check_inputs, has_depth, step
+from fusion.uncertainty import parallax_px, relative_depth_sigma, support_weight
 
 # exp(-cost) is evaluated for cost <= this only (larger costs give c_ij = 0): keeps c_ij out of
 # the subnormal range, where the CPU's float arithmetic is ~50x slower.
@@ -54,7 +64,7 @@ MAX_COST = 80.0
 class FilterConfig:
     """How depth maps are filtered before fusion."""
 
-    check: Literal["dynamic", "levels", "fixed"] = "dynamic"
+    check: Literal["dynamic", "levels", "fixed", "adaptive"] = "dynamic"
     """Which multi-view consistency check to apply."""
     prob_thresh: float = 0.4
     """Drop reference pixels whose probability is below this (phi); unused without a map."""
@@ -79,6 +89,18 @@ class FilterConfig:
     """Fixed check: relative depth error below this."""
     fixed_min_views: int = 3
     """Fixed check: keep pixels consistent in at least this many neighbours."""
+    adaptive_sigma_steps: float = 2.0
+    """Adaptive check: tolerated relative depth disagreement, in the pixel's hypothesis steps
+    at probability 1."""
+    adaptive_prob_power: float = 0.5
+    """Adaptive check: the tolerance grows as probability ** -this (0: probability unused)."""
+    adaptive_max_reproj_px: float = 1.0
+    """Adaptive check: a consistent neighbour also reprojects within this many pixels."""
+    adaptive_parallax_px: float = 0.0
+    """Adaptive check: a consistent neighbour counts min(1, parallax * tolerance / this); 0:
+    each counts 1."""
+    adaptive_min_support: float = 2.0
+    """Adaptive check: keep pixels whose consistent neighbours count at least this."""
     sampling: Literal["nearest", "bilinear"] = "bilinear"
     """How a neighbour's depth is read at a reprojected point: the nearest pixel, or bilinear
     over the surrounding pixels on the point's surface (``fusion.reprojection``)."""
@@ -87,7 +109,7 @@ class FilterConfig:
     depth in that neighbour: keeps depth edges and outlier pixels from blending in."""
 
     def __post_init__(self) -> None:
-        for name, choices in (("check", ("dynamic", "levels", "fixed")),
+        for name, choices in (("check", ("dynamic", "levels", "fixed", "adaptive")),
                               ("dynamic_tau_scaling", ("none", "in_frame")),
                               ("sampling", ("nearest", "bilinear"))):
             if getattr(self, name) not in choices:
@@ -95,7 +117,8 @@ class FilterConfig:
                                  f"got {getattr(self, name)!r}")
         for name in ("dynamic_lambda", "dynamic_tau", "levels_pixel_step_px",
                      "levels_rel_depth_step", "fixed_pixel_thresh_px", "fixed_rel_depth_thresh",
-                     "sample_surface_rel_depth"):
+                     "sample_surface_rel_depth", "adaptive_sigma_steps",
+                     "adaptive_max_reproj_px", "adaptive_min_support"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"FilterConfig.{name} must be > 0, got {getattr(self, name)}")
         if not 0 <= self.prob_thresh <= 1:
@@ -105,6 +128,9 @@ class FilterConfig:
                              f"got {self.dynamic_min_view_consistency}")
         if self.levels_max < 2:
             raise ValueError(f"FilterConfig.levels_max must be >= 2, got {self.levels_max}")
+        if self.adaptive_prob_power < 0 or self.adaptive_parallax_px < 0:
+            raise ValueError("FilterConfig.adaptive_prob_power and adaptive_parallax_px must be "
+                             f">= 0, got {self.adaptive_prob_power}, {self.adaptive_parallax_px}")
         if self.fixed_min_views < 1:
             raise ValueError(
                 f"FilterConfig.fixed_min_views must be >= 1, got {self.fixed_min_views}")
@@ -165,7 +191,9 @@ class Tally:
     ``like``: a tensor of the per-pixel shape, dtype and device (any shape S);
     ``num_neighbors``: N, how many neighbours will be added in all. ``add`` takes (G, *S) errors
     of G neighbours (+inf, or enormous, where a neighbour gives no reprojection) and returns
-    their consistency, (G, *S) of 1.0 / 0.0.
+    their consistency, (G, *S) of 1.0 / 0.0. The adaptive check also takes each pixel's
+    tolerance ``tolerance`` (*S, ``fusion.uncertainty.relative_depth_sigma``) and the pairs'
+    ``parallax`` (G, *S, ``fusion.uncertainty.parallax_px``).
     """
 
     def __init__(self, config: FilterConfig, like: torch.Tensor, num_neighbors: int):
@@ -175,6 +203,7 @@ class Tally:
         self.num_consistent = torch.zeros_like(like)
         self.depth_sum = torch.zeros_like(like)
         self.num_in_frame = torch.zeros_like(like) if config.counts_in_frame else None
+        self.support = torch.zeros_like(like) if config.check == "adaptive" else None
         if config.check == "levels":
             self.levels = torch.arange(2, config.levels_max + 1, dtype=like.dtype,
                                        device=like.device).reshape(-1, 1, *[1] * like.ndim)
@@ -183,7 +212,8 @@ class Tally:
 
     def add(self, reproj_error_px: torch.Tensor, rel_depth_error: torch.Tensor,
             reprojected_depth: torch.Tensor | None = None, in_frame: torch.Tensor | None = None,
-            at: slice = slice(None)) -> torch.Tensor:
+            at: slice = slice(None), tolerance: torch.Tensor | None = None,
+            parallax: torch.Tensor | None = None) -> torch.Tensor:
         """Add G neighbours' (G, *S') errors of the pixels ``at`` (a slice of the first axis,
         S' its shape; all pixels by default)."""
         config = self.config
@@ -197,6 +227,15 @@ class Tally:
                                   rel_depth_error / config.levels_rel_depth_step)
             self.level_counts[:, at] += step(self.levels - ratio).sum(dim=1)
             consistent = step(torch.rsub(ratio, float(config.levels_max)))
+        elif config.check == "adaptive":
+            if tolerance is None or parallax is None:
+                raise ValueError("the adaptive check needs each pixel's tolerance and the "
+                                 "pairs' parallax")
+            ratio = torch.maximum(reproj_error_px / config.adaptive_max_reproj_px,
+                                  rel_depth_error / tolerance)
+            consistent = step(torch.rsub(ratio, 1.0))
+            weight = support_weight(parallax, tolerance, config.adaptive_parallax_px)
+            self.support[at] += _over_block(weight.mul_(consistent))
         else:
             ratio = torch.maximum(reproj_error_px / config.fixed_pixel_thresh_px,
                                   rel_depth_error / config.fixed_rel_depth_thresh)
@@ -223,6 +262,8 @@ class Tally:
             return self.c_geo >= tau
         if config.check == "levels":
             return (self.level_counts >= self.levels[:, 0]).any(dim=0)
+        if config.check == "adaptive":
+            return self.support >= config.adaptive_min_support
         return self.num_consistent >= config.fixed_min_views
 
 
@@ -232,11 +273,14 @@ def _over_block(values: torch.Tensor) -> torch.Tensor:
 
 
 def check_consistency(reproj_error_px: torch.Tensor, rel_depth_error: torch.Tensor,
-                      config: FilterConfig, in_frame: torch.Tensor | None = None) -> Consistency:
+                      config: FilterConfig, in_frame: torch.Tensor | None = None,
+                      tolerance: torch.Tensor | None = None,
+                      parallax: torch.Tensor | None = None) -> Consistency:
     """Apply ``config.check`` to (N, H, W) errors (+inf where a neighbour gives nothing).
 
     ``in_frame`` (N, H, W) bool: whether each pixel's point lies inside each neighbour's image;
-    needed when ``config.dynamic_tau_scaling`` is ``in_frame``.
+    needed when ``config.dynamic_tau_scaling`` is ``in_frame``. ``tolerance`` (H, W) and
+    ``parallax`` (N, H, W): the adaptive check's inputs (``fusion.uncertainty``).
     """
     if reproj_error_px.shape != rel_depth_error.shape or reproj_error_px.ndim != 3:
         raise ValueError("errors must both be (N, H, W), got "
@@ -246,19 +290,23 @@ def check_consistency(reproj_error_px: torch.Tensor, rel_depth_error: torch.Tens
                          f"the errors' shape {tuple(reproj_error_px.shape)}")
     tally = Tally(config, reproj_error_px[0], num_neighbors=reproj_error_px.shape[0])
     consistent = tally.add(reproj_error_px, rel_depth_error,
-                           in_frame=None if in_frame is None else in_frame.to(tally.c_geo.dtype))
+                           in_frame=None if in_frame is None else in_frame.to(tally.c_geo.dtype),
+                           tolerance=tolerance, parallax=parallax)
     return Consistency(passes=tally.passes(), consistent=consistent > 0, c_geo=tally.c_geo)
 
 
 def filter_depth(ref_depth: torch.Tensor, ref_prob: torch.Tensor | None, ref_K, ref_cam_from_world,
                  src_depths: torch.Tensor, src_K, src_cam_from_world,
-                 config: FilterConfig = FilterConfig()) -> FilterResult:
+                 config: FilterConfig = FilterConfig(),
+                 ref_rel_step: torch.Tensor | float | None = None) -> FilterResult:
     """Filter and fuse one reference depth map against its neighbours.
 
     Shapes: ``ref_depth`` (H, W), ``ref_prob`` (H, W) or None, ``ref_K`` (3, 3),
     ``ref_cam_from_world`` (4, 4), ``src_depths`` (N, Hs, Ws) (one size for all neighbours, see
     ``fusion.reprojection.stack_depth_maps``), ``src_K`` (N, 3, 3), ``src_cam_from_world``
     (N, 4, 4). Cameras may be numpy or torch; tensors come back on the depth's device and dtype.
+    ``ref_rel_step``: the reference's relative hypothesis step, (H, W) or one number; needed by
+    the adaptive check only.
     """
     check_inputs(ref_depth, src_depths)
     if ref_prob is not None and ref_prob.shape != ref_depth.shape:
@@ -269,14 +317,18 @@ def filter_depth(ref_depth: torch.Tensor, ref_prob: torch.Tensor | None, ref_K, 
     if ref_prob is not None:
         candidate &= ref_prob >= config.prob_thresh
     pixels = Pixels.of(ref_depth, candidate)
+    tolerance = _adaptive_tolerance(config, ref_rel_step, ref_depth, ref_prob, candidate)
     tally = Tally(config, pixels.depth, num_neighbors=len(neighbours))
     for at, part in pixels.chunks():
         for block in neighbours.blocks(len(part)):
             pair = neighbours.reproject(part, block, config.sampling,
                                         config.sample_surface_rel_depth,
                                         with_in_frame=config.counts_in_frame)
+            adaptive = {} if tolerance is None else {
+                "tolerance": tolerance[at],
+                "parallax": parallax_px(neighbours.epipoles[block], part.x, part.y, part.depth)}
             tally.add(pair.reproj_error_px, pair.rel_depth_error, pair.reprojected_depth,
-                      pair.in_frame, at=at)
+                      pair.in_frame, at=at, **adaptive)
     keep = tally.passes()
     fused = (tally.depth_sum + pixels.depth).div_(tally.num_consistent + 1).mul_(keep)
 
@@ -287,3 +339,26 @@ def filter_depth(ref_depth: torch.Tensor, ref_prob: torch.Tensor | None, ref_K, 
     return FilterResult(mask=scatter(keep), fused_depth=scatter(fused),
                         c_geo=scatter(tally.c_geo),
                         num_consistent=scatter(tally.num_consistent.to(torch.int32)))
+
+
+def _adaptive_tolerance(config: FilterConfig, rel_step, ref_depth: torch.Tensor,
+                        ref_prob: torch.Tensor | None, candidate: torch.Tensor
+                        ) -> torch.Tensor | None:
+    """The adaptive check's tolerance at the candidate pixels, (P,) in row-major order; None
+    for the other checks."""
+    if config.check != "adaptive":
+        return None
+    if rel_step is None:
+        raise ValueError("filter_depth: the adaptive check needs ref_rel_step (the view's "
+                         "relative hypothesis step)")
+    step_map = torch.as_tensor(rel_step, dtype=ref_depth.dtype, device=ref_depth.device)
+    if step_map.ndim:
+        if step_map.shape != ref_depth.shape:
+            raise ValueError(f"ref_rel_step must be a number or of ref_depth's shape "
+                             f"{tuple(ref_depth.shape)}, got {tuple(step_map.shape)}")
+        step_map = step_map[candidate]
+    else:
+        step_map = step_map.expand(int(candidate.sum()))
+    prob = None if ref_prob is None else ref_prob[candidate]
+    return relative_depth_sigma(step_map, prob, config.adaptive_sigma_steps,
+                                config.adaptive_prob_power)

@@ -74,6 +74,16 @@ def view_filter_config(ctx: RunContext, scene, v: int, depth: torch.Tensor):
                                                                       step))
 
 
+def view_rel_step(ctx: RunContext, scene, v: int, depth: torch.Tensor) -> torch.Tensor | None:
+    """(H, W) relative hypothesis step of view ``v`` at each pixel's depth (the adaptive
+    check's input); None for the other checks."""
+    from pipeline.inference import relative_depth_step
+
+    if ctx.config.filter.check != "adaptive":
+        return None
+    return relative_depth_step(scene, v, ctx.config.model, depth.clamp_min(1e-6))
+
+
 def filter_view(ctx: RunContext, store, scene, v: int) -> tuple[dict, list[int]]:
     """Filter view ``v`` against its neighbours whose depth the store holds.
 
@@ -98,7 +108,8 @@ def filter_view(ctx: RunContext, store, scene, v: int) -> tuple[dict, list[int]]
         result = filter_depth(depth, prob, view.K, view.cam_from_world, torch.stack(sources),
                               np.stack([scene.views[j].K for j in usable]),
                               np.stack([scene.views[j].cam_from_world for j in usable]),
-                              view_filter_config(ctx, scene, v, depth))
+                              view_filter_config(ctx, scene, v, depth),
+                              view_rel_step(ctx, scene, v, depth))
     else:
         result = _empty_filter(*depth.shape)
     # the kept points' positions only (no colours, normals or confidences): their ground bounds
