@@ -12,7 +12,11 @@ model's and the views' poses (``model_to_scene_shift``: the recentring, whatever
 ``fusion.tiepoints.view_errors`` scores the raw depth (``depth``), the filtered depth
 (``filtered_depth`` where ``mask``: its ``share_with_depth`` is the share of tie points the
 filter kept) and the flat-plane oracle; the overall figures pool every (view, tie point) pair.
-Nothing in ``OUT`` is written, except that a distorted model whose undistorted copy in
+When the run has its merged cloud (``OUT/merged.ply``), ``cloud`` scores it at the tie points
+(``fusion.tiepoint_cloud``): the share of fused points near a tie point that lie within tau of
+its surface (a plane through its neighbouring tie points), tau one ground sample distance of
+the run (the median over views of the filtered median depth over the focal length) unless
+given. Nothing in ``OUT`` is written, except that a distorted model whose undistorted copy in
 ``OUT/work`` is gone is undistorted there again (as resuming the run would).
 """
 
@@ -23,6 +27,7 @@ from pathlib import Path, PurePosixPath
 
 import numpy as np
 
+from fusion.tiepoint_cloud import cloud_precision_at_tiepoints
 from fusion.tiepoints import PLANE, REL_THRESHOLDS, error_summary, view_errors
 from pipeline.scene import Scene
 
@@ -31,6 +36,9 @@ MIN_TRACK_LENGTH = 3
 MAPS = ("depth", "filtered_depth")
 """The run's depth maps that are scored, in table order; the oracle is scored where the first
 has depth."""
+CLOUD_PLANE_NEIGHBORS = 8
+"""A tie point's surface is the plane through this many nearest other tie points (a scene with
+no more tie points than this gets no cloud score)."""
 PRINTED_VIEWS = 50
 """``tiepoint_table`` lists at most this many views (the JSON holds all)."""
 
@@ -151,11 +159,41 @@ def _view_maps(store, v: int) -> dict[str, np.ndarray] | str:
     return {"depth": depth, "filtered_depth": np.where(mask, filtered, 0.0)}
 
 
-def evaluate_tiepoints(out: str | os.PathLike, min_track_length: int = MIN_TRACK_LENGTH) -> dict:
+def run_gsd(scene: Scene, store) -> float | None:
+    """The run's ground sample distance: the median over filtered views of their kept pixels'
+    median depth over the focal length (None when no view kept a pixel)."""
+    found = []
+    for v, view in enumerate(scene.views):
+        depth = (store.done_record("filter", v) or {}).get("median_depth")
+        if depth:
+            found.append(depth / float(view.K[0, 0]))
+    return float(np.median(found)) if found else None
+
+
+def cloud_at_tiepoints(out: Path, scene: Scene, store, points: np.ndarray,
+                       tau_m: float | None = None) -> dict | None:
+    """``fusion.tiepoint_cloud`` on ``OUT/merged.ply`` (moved into scene coordinates) at tau
+    ``tau_m`` (default: ``run_gsd``), plus ``tau_source``; None without a merged cloud or with
+    ``CLOUD_PLANE_NEIGHBORS`` tie points or fewer."""
+    from pipeline.io.ply import read_ply
+
+    merged = out / "merged.ply"
+    tau = tau_m if tau_m is not None else run_gsd(scene, store)
+    if not merged.is_file() or tau is None or len(points) <= CLOUD_PLANE_NEIGHBORS:
+        return None
+    cloud = read_ply(merged).points - np.asarray(scene.world_offset, dtype=np.float64)
+    found = cloud_precision_at_tiepoints(cloud, points, tau, CLOUD_PLANE_NEIGHBORS)
+    return {**found, "tau_source": "given" if tau_m is not None else "1 GSD"}
+
+
+def evaluate_tiepoints(out: str | os.PathLike, min_track_length: int = MIN_TRACK_LENGTH,
+                       cloud_tau_m: float | None = None) -> dict:
     """The run's depth maps at the tie points of its scene, per view and pooled over views.
 
     Returns ``{"run", "scene", "model", "min_track_length", "thresholds", "num_tie_points",
-    "num_observations", "num_views", "skipped_views", "overall", "per_view"}``: ``overall`` and
+    "num_observations", "num_views", "skipped_views", "overall", "per_view", "cloud"}``:
+    ``cloud`` is ``cloud_at_tiepoints`` (tau ``cloud_tau_m``, default one GSD) or None;
+    ``overall`` and
     each ``per_view`` entry (``view``, ``name``, ``num_observed``) hold an
     ``fusion.tiepoints.error_summary`` for each of ``MAPS`` and for ``"plane"``;
     ``skipped_views`` lists the views without maps (``view``, ``name``, ``reason``).
@@ -188,7 +226,8 @@ def evaluate_tiepoints(out: str | os.PathLike, min_track_length: int = MIN_TRACK
             "min_track_length": int(min_track_length), "thresholds": list(REL_THRESHOLDS),
             "num_tie_points": len(points), "num_observations": len(point_idx),
             "num_views": len(per_view), "skipped_views": skipped, "overall": overall,
-            "per_view": per_view}
+            "per_view": per_view,
+            "cloud": cloud_at_tiepoints(out, scene, store, points, cloud_tau_m)}
 
 
 def _pct(value: float) -> str:
@@ -212,6 +251,11 @@ def tiepoint_table(result: dict) -> str:
                  *(_pct(s[f"within_{p}pct"]) for p in pcts), _pct(s[f"over_{top}pct"]),
                  f"{s['median_rel_error']:.2e}"]
         lines.append(f"{labels.get(name, name):16}" + "".join(f"{c:>11}" for c in cells))
+    cloud = result.get("cloud")
+    if cloud:
+        lines.append(f"fused cloud near tie points (tau {cloud['tau']:.3g}, {cloud['tau_source']}):"
+                     f" {cloud['num_near']} points near {cloud['num_tie_points_near']} tie "
+                     f"points, {_pct(cloud['precision'])}% within tau of their surface")
     names = list(result["overall"])
     lines += ["", f"{'view':24}{'points':>8}"
               + "".join(f"{labels.get(n, n) + ' <=' + top + '%':>24}" for n in names)

@@ -191,6 +191,7 @@ def test_a_real_run_evaluated_written_and_reported(tmp_path, capsys):
         assert s["within_1pct"] + s["over_1pct"] == pytest.approx(1.0)
         assert s["median_rel_error"] >= 0
     assert printed["overall"]["depth"]["share_with_depth"] == 1.0
+    assert printed["cloud"] is None          # 6 tie points: too few for local planes
     assert "plane (oracle)" in captured.err and "kept by filter %" in captured.err
 
     assert main(["report", str(out)]) == 0
@@ -213,3 +214,23 @@ def test_model_to_scene_shift_is_the_recentring_and_refuses_other_transforms(tmp
     scene[1, :3, 3] += 0.1
     with pytest.raises(ValueError, match="more than one translation"):
         model_to_scene_shift(model, scene, tmp_path)
+
+
+def test_the_merged_cloud_is_scored_at_the_tie_points_in_scene_coordinates(tmp_path):
+    from types import SimpleNamespace
+
+    from pipeline.io.ply import PlyCloud, write_ply
+    from pipeline.tiepoint_eval import cloud_at_tiepoints
+
+    grid = np.stack(np.meshgrid(np.arange(6.0), np.arange(5.0)), -1).reshape(-1, 2)
+    ties = np.column_stack([grid, 0.2 * grid[:, 0]])                 # the plane z = 0.2 x
+    normal = np.array([-0.2, 0.0, 1.0]) / np.hypot(0.2, 1.0)
+    side = np.array([0.0, 0.1, 0.0])                                 # 0.1 along the plane
+    cloud = np.concatenate([ties + side, ties - side, ties + side + 0.05 * normal,
+                            ties - side + 0.6 * normal])             # a quarter 0.6 off it
+    write_ply(tmp_path / "merged.ply", PlyCloud(points=cloud + SHIFT))  # file coordinates
+    scene = SimpleNamespace(world_offset=SHIFT)
+    found = cloud_at_tiepoints(tmp_path, scene, None, ties, tau_m=0.25)
+    assert found["num_near"] == len(cloud) and found["tau_source"] == "given"
+    assert found["precision"] == pytest.approx(0.75)
+    assert cloud_at_tiepoints(tmp_path / "nothing", scene, None, ties, tau_m=0.25) is None
