@@ -131,7 +131,7 @@ filter:
   # A consistent neighbour counts min(1, parallax * tolerance / this); 0: each counts 1.
   adaptive_parallax_px: 0.0
   # Keep pixels whose consistent neighbours count at least this.
-  adaptive_min_support: 2.0
+  adaptive_min_support: 1.0
   # Read a neighbour's depth at a reprojected point from the nearest pixel, or bilinear.
   sampling: bilinear
   # Bilinear sampling uses only the pixels within this relative depth of the point's own depth.

@@ -99,7 +99,7 @@ class FilterConfig:
     adaptive_parallax_px: float = 0.0
     """Adaptive check: a consistent neighbour counts min(1, parallax * tolerance / this); 0:
     each counts 1."""
-    adaptive_min_support: float = 2.0
+    adaptive_min_support: float = 1.0
     """Adaptive check: keep pixels whose consistent neighbours count at least this."""
     sampling: Literal["nearest", "bilinear"] = "bilinear"
     """How a neighbour's depth is read at a reprojected point: the nearest pixel, or bilinear
