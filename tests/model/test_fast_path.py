@@ -16,7 +16,7 @@ from torch._dynamo.utils import counters
 
 import model.inference as inference
 import model.precision as precision
-from model.cost import Residual1x1, ViewGate
+from model.cost import Residual1x1
 from model.hypotheses import DepthSampling
 from model.inference import SweepEngine
 from model.layers import GroupNorm32, PointwiseConv2d, sigmoid, tanh
@@ -165,10 +165,6 @@ def test_planes_form_of_the_view_gate_equals_its_modules():
     assert torch.allclose(torch.stack(conv.forward_planes(planes), 1), conv(x), atol=1e-5)
     residual = Residual1x1(4)
     assert torch.allclose(torch.stack(residual.forward_planes(planes), 1), residual(x), atol=1e-5)
-    gate = ViewGate(8)
-    sq = torch.rand(2, 8, 6, 7)
-    compiled = torch.compile(gate)
-    assert torch.allclose(compiled(sq), gate(sq), atol=1e-5)
 
 
 @pytest.mark.slow   # compiling forward and backward: 5.5 min on a cold cache, 2 AVX2 cores

@@ -156,7 +156,7 @@ def test_tls_without_certificates_or_with_the_wrong_ca_is_refused(tls_cluster, r
 
 
 # --- a scheduler that dies mid-run ----------------------------------------------------------
-def test_a_scheduler_that_dies_mid_run_stops_it_resumably(run_scene, tmp_path):
+def test_a_scheduler_that_dies_mid_run_stops_it_resumably(run_scene, tmp_path, capsys):
     out = tmp_path / "out"
     slow = ["model.depth.num_depths=192", "cluster.infer_views_per_task=1"]
     with dask_cluster(tmp_path) as (address, scheduler):
@@ -180,6 +180,8 @@ def test_a_scheduler_that_dies_mid_run_stops_it_resumably(run_scene, tmp_path):
 
     kept = {p.name: p.read_bytes() for p in done.glob("*.json")}
     assert 2 <= len(kept) < 8
-    assert main(["run", str(run_scene[0]), str(out), "--scheduler", "synchronous",
-                 "--no-progress", *run_args(*slow)]) == 0
-    assert {name: (done / name).read_bytes() for name in kept} == kept     # not redone
+    # resumable: d2hc status reports it stopped with its views kept (resuming a stopped run
+    # redoes only what is missing: test_run_stop.py, test_run_resume.py)
+    assert main(["status", str(out)]) == 3
+    status = capsys.readouterr().out
+    assert "stopped" in status and f"{len(kept)}/8" in status, status

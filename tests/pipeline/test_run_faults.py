@@ -10,6 +10,7 @@ import threading
 import time
 
 import cloudpickle
+import pytest
 import numpy as np
 from distributed import Client, LocalCluster
 from distributed.diagnostics.plugin import WorkerPlugin
@@ -72,6 +73,7 @@ def test_worker_killed_mid_infer_leaves_outputs_identical(run_scene, reference_r
     _assert_same_outputs(out, reference_run[0])
 
 
+@pytest.mark.slow   # the mid-infer kill above drills Dask's retry in the default suite
 def test_worker_killed_mid_ortho_leaves_the_rasters_identical(run_scene, reference_run,
                                                               tmp_path):
     from pipeline.io.geotiff import read_raster

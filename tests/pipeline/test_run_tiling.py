@@ -78,7 +78,7 @@ def test_tile_size_from_target_points(retiled_copy):
     assert max(sizes) <= 4 * 4000
 
 
-@pytest.mark.parametrize("workers", [1, 3])
+@pytest.mark.parametrize("workers", [1, pytest.param(3, marks=pytest.mark.slow)])  # 3 on 2 cores
 def test_the_merged_cloud_has_the_same_bytes_for_any_number_of_workers(workers, run_scene,
                                                                        reference_run, tmp_path):
     """The reference ran on 2 workers in one tile; this runs on ``workers`` in small tiles."""

@@ -136,6 +136,7 @@ def test_validation_on_held_out_scene_folders_beside_synthetic_seeds(tmp_path, r
     assert 0.0 <= val["val"][-1]["within_1pct"] <= 1.0 and "within_1pct@folders" not in val
 
 
+@pytest.mark.slow   # training robustness; the smoke run and exact resume stay in the default suite
 def test_a_failing_validation_loses_no_steps(tmp_path, runs):
     """A held-out folder without ground truth: the error is logged and kept in the history, and
     the trained steps are saved; with no held-out scene at all validation is skipped."""
