@@ -23,6 +23,7 @@ Usage: python bench/scale_10k.py --views 1000 3000 10000 [--size 32x24] [--worke
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import shutil
@@ -98,7 +99,8 @@ class Cluster:
     def kill(self) -> None:
         """SIGKILL every group (driver, scheduler, workers) and wait until they are gone."""
         for group in self.groups:
-            with_suppress_lookup(os.killpg, group, signal.SIGKILL)
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(group, signal.SIGKILL)
         for p in [self.scheduler, *self.workers, *self.drivers]:
             p.wait()        # reaped: a zombie driver would hold the run folder
         deadline = time.monotonic() + 10
@@ -109,13 +111,6 @@ class Cluster:
                 except ProcessLookupError:
                     break
                 time.sleep(0.05)
-
-
-def with_suppress_lookup(func, *args):
-    try:
-        func(*args)
-    except ProcessLookupError:
-        pass
 
 
 def task_seconds(out: Path, since: float) -> float:
