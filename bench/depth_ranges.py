@@ -8,8 +8,8 @@ For each held-out survey (``d2hc synth``), tie points are drawn as a structure-f
 model would have them: random surface pixels of every view back-projected with their true
 depth, each observed by every view whose true depth agrees with it (0.5%). The range of a view
 is then ``pipeline.scene.view_selection.depth_ranges_from_points`` of the points it observes, for
-several percentile / margin settings; the COLMAP reader uses (1, 99) and 0.25 (COLMAP's own
-x0.75 / x1.25). Printed per setting, over all views of all seeds: the share of ground-truth
+several percentile / margin settings; the COLMAP reader uses (1, 99) and
+``scene.depth_range_margin`` (0.1 by default; COLMAP's own is 0.25, x0.75 / x1.25). Printed per setting, over all views of all seeds: the share of ground-truth
 pixels outside the range (the depth the sweep can never find), the range's width in inverse
 depth relative to the generator's cam-file range (the true min / max widened by 5%: one
 hypothesis step scales with it), and the worst view's share outside.

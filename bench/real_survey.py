@@ -83,13 +83,24 @@ def main() -> int:
     print(f"run: {run_s:.0f} s ({', '.join(f'{k} {v:.0f} s' for k, v in stages.items())})")
     done = subprocess.run([*cli, "eval", "--tiepoints", str(out)], check=True,
                           capture_output=True, text=True)
-    overall = json.loads(done.stdout)["tiepoints"]["overall"]
-    print("| maps | within 0.1% | 0.25% | 0.5% | 1% | off > 1% | with depth |")
-    print("| --- | --- | --- | --- | --- | --- | --- |")
-    for name, s in overall.items():
-        print(f"| {name} | {s['within_0.1pct']:.3f} | {s['within_0.25pct']:.3f} | "
-              f"{s['within_0.5pct']:.3f} | {s['within_1pct']:.3f} | {s['over_1pct']:.3f} | "
-              f"{s['share_with_depth']:.3f} |")
+    result = json.loads(done.stdout)["tiepoints"]
+    noise = result["tie_point_noise"]
+    print("| maps | tie points | within 0.1% | 0.25% | 0.5% | 1% | off > 1% | with depth |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
+    rows = [(name, "all", s) for name, s in result["overall"].items()]
+    rows.append(("exact maps (ceiling)", "all", {**noise["exact_maps"], "over_1pct": None,
+                                                 "share_with_depth": None}))
+    limit = f"own sd <= {100 * noise['precise_rel_sigma']:g}%"
+    rows += [(name, limit, s) for name, s in noise["precise"].items()]
+    for name, which, s in rows:
+        cells = [s[k] for k in ("within_0.1pct", "within_0.25pct", "within_0.5pct",
+                                "within_1pct", "over_1pct", "share_with_depth")]
+        print(f"| {name} | {which} | "
+              + " | ".join("-" if c is None else f"{c:.3f}" for c in cells) + " |")
+    print(f"tie points: image noise {noise['sigma_px']:.2f} px, median own depth sd "
+          f"{100 * noise['median_rel_depth_sigma']:.3f}%, "
+          f"{noise['precise']['depth']['num_points']} of {result['overall']['depth']['num_points']}"
+          f" (view, tie point) pairs precise")
     return 0
 
 

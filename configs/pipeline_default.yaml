@@ -14,6 +14,10 @@ scene:
   # The CRS the scene's coordinates are in ("EPSG:32632" or WKT; projected, metres, Z up):
   # products are then in its XY; null = a local ground frame from the cameras.
   crs: null
+  # COLMAP scenes: each view's depth range is its sparse points' 1st-99th percentile depths
+  # widened by this share (low x (1 - margin), high x (1 + margin); COLMAP's own is 0.25).
+  # Narrower: finer depth steps for the same num_depths; depths outside the range are lost.
+  depth_range_margin: 0.1
 
 model:
   # network (DH-RMVSNet) or planesweep (classical ZNCC plane sweep, needs no weights).

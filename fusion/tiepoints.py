@@ -7,6 +7,13 @@ oracle scores, on the same points, a plane fitted to those tie points themselves
 that a flat field describes well scores high with the oracle too, so a depth map's score means
 something only beside it.
 
+Tie points are measurements too: a point triangulated from a few images over a short baseline
+has a depth error of its own. ``triangulation_covariances`` gives each point's first-order
+covariance from its observations (pixel noise ``sigma_px`` on every image point, estimated by
+``pixel_sigma`` from the model's residuals); ``depth_sigmas`` its standard deviation along a
+view's camera z; ``exact_map_shares`` what depth maps without any error would score against such
+noisy tie points: the ceiling of the shares within each tolerance.
+
 Convention:
     ``cam_from_world`` is (4, 4) world-to-camera with OpenCV axes (x right, y down, z forward);
     ``K`` is (3, 3) with integer pixel centres: pixel (x, y) is the ray ``K^-1 (x, y, 1)``, the
@@ -21,7 +28,11 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
+import math
+
 import numpy as np
+
+_erf = np.frompyfunc(math.erf, 1, 1)
 
 REL_THRESHOLDS = (0.001, 0.0025, 0.005, 0.01)
 """Relative depth errors the shares are counted at (0.1, 0.25, 0.5 and 1 %)."""
@@ -114,11 +125,13 @@ class ViewErrors:
     """One view's tie points and the relative depth errors there.
 
     N counts the view's tie points in front of the camera whose nearest pixel lies in the image.
-    Fields: ``pixels`` (N, 2) int64 (column, row); ``tie_depth`` (N,) camera z; ``errors`` by
-    name, (N,) float64: one per depth map given, and ``"plane"`` for the flat-plane oracle
-    (NaN where ``oracle_on`` has no depth, inf where the plane gives none).
+    Fields: ``index`` (N,) int64, which of the given points they are; ``pixels`` (N, 2) int64
+    (column, row); ``tie_depth`` (N,) camera z; ``errors`` by name, (N,) float64: one per depth
+    map given, and ``"plane"`` for the flat-plane oracle (NaN where ``oracle_on`` has no depth,
+    inf where the plane gives none).
     """
 
+    index: np.ndarray
     pixels: np.ndarray
     tie_depth: np.ndarray
     errors: dict[str, np.ndarray]
@@ -151,7 +164,93 @@ def view_errors(points_world, K, cam_from_world, depth_maps: Mapping[str, np.nda
         oracle = relative_errors(plane_depths(*plane, projected, K), depth)
         oracle = np.where(np.isnan(oracle), np.inf, oracle)
     errors[PLANE] = np.where(np.isnan(errors[oracle_on]), np.nan, oracle)
-    return ViewErrors(pixels=cols_rows, tie_depth=depth, errors=errors)
+    return ViewErrors(index=np.flatnonzero(inside), pixels=cols_rows, tie_depth=depth,
+                      errors=errors)
+
+
+def _observation_jacobians(points, point_idx, image_idx, K, cams_from_world):
+    """(projected (M, 2), jacobians (M, 2, 3)): each observation's projection and its
+    derivative by the world point (pinhole ``K`` (C, 3, 3), ``cams_from_world`` (C, 4, 4))."""
+    K = np.asarray(K, dtype=np.float64)
+    T = np.asarray(cams_from_world, dtype=np.float64)
+    R, t = T[image_idx, :3, :3], T[image_idx, :3, 3]
+    cam = np.einsum("mij,mj->mi", R, points[point_idx]) + t
+    x, y, z = cam[:, 0], cam[:, 1], cam[:, 2]
+    k = K[image_idx]
+    fx, fy, skew = k[:, 0, 0], k[:, 1, 1], k[:, 0, 1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = (fx * x + skew * y) / z + k[:, 0, 2]
+        v = fy * y / z + k[:, 1, 2]
+        d_cam = np.zeros((len(z), 2, 3))
+        d_cam[:, 0, 0], d_cam[:, 0, 1] = fx / z, skew / z
+        d_cam[:, 0, 2] = -(fx * x + skew * y) / z**2
+        d_cam[:, 1, 1], d_cam[:, 1, 2] = fy / z, -fy * y / z**2
+    return np.stack([u, v], axis=1), d_cam @ R
+
+
+def _observations(points, point_idx, image_idx, num_images: int):
+    points = _points(points, "points")
+    point_idx = np.asarray(point_idx, dtype=np.int64)
+    image_idx = np.asarray(image_idx, dtype=np.int64)
+    if point_idx.shape != image_idx.shape or point_idx.ndim != 1:
+        raise ValueError(f"point_idx {point_idx.shape} and image_idx {image_idx.shape} must be "
+                         "(M,) arrays of one length")
+    if len(point_idx) and (point_idx.min() < 0 or point_idx.max() >= len(points)
+                           or image_idx.min() < 0 or image_idx.max() >= num_images):
+        raise ValueError("point_idx / image_idx index outside the points / images given")
+    return points, point_idx, image_idx
+
+
+def pixel_sigma(points, point_idx, image_idx, observed_pixels, K, cams_from_world) -> float:
+    """The image points' noise (px): the RMS of the reprojection residuals of ``points``
+    (P, 3) at their ``observed_pixels`` (M, 2) (observation m: point ``point_idx[m]`` in image
+    ``image_idx[m]``), corrected for the 3 coordinates each point fits (2M - 3P degrees of
+    freedom). NaN with no degree of freedom left."""
+    points, point_idx, image_idx = _observations(points, point_idx, image_idx, len(K))
+    projected, _ = _observation_jacobians(points, point_idx, image_idx, K, cams_from_world)
+    residual = projected - np.asarray(observed_pixels, dtype=np.float64)
+    dof = 2 * len(point_idx) - 3 * len(np.unique(point_idx))
+    return float(np.sqrt(np.sum(residual**2) / dof)) if dof > 0 else float("nan")
+
+
+def triangulation_covariances(points, point_idx, image_idx, K, cams_from_world,
+                              sigma_px: float) -> np.ndarray:
+    """(P, 3, 3) first-order covariance of each triangulated point of ``points`` (P, 3) from its
+    observations (point ``point_idx[m]`` seen by image ``image_idx[m]``; pinhole ``K`` (C, 3, 3),
+    ``cams_from_world`` (C, 4, 4)), every image point with isotropic noise ``sigma_px``:
+    ``sigma_px**2 (sum_m J_m^T J_m)^-1``, J the projection's derivative. Points whose rays
+    cannot fix them (one observation, parallel rays) get inf."""
+    points, point_idx, image_idx = _observations(points, point_idx, image_idx, len(K))
+    _, J = _observation_jacobians(points, point_idx, image_idx, K, cams_from_world)
+    info = np.zeros((len(points), 3, 3))
+    np.add.at(info, point_idx, np.einsum("mki,mkj->mij", J, J))
+    scale = np.maximum(np.abs(info).max(axis=(1, 2)), np.finfo(float).tiny)
+    well_posed = np.linalg.cond(info / scale[:, None, None]) < 1e12
+    cov = np.full((len(points), 3, 3), np.inf)
+    cov[well_posed] = np.linalg.inv(info[well_posed]) * sigma_px**2
+    return cov
+
+
+def depth_sigmas(covariances, cam_from_world) -> np.ndarray:
+    """(N,) standard deviation of the camera z (depth) of points with ``covariances``
+    (N, 3, 3) in the view ``cam_from_world`` (4, 4)."""
+    axis = np.asarray(cam_from_world, dtype=np.float64)[2, :3]
+    with np.errstate(invalid="ignore"):
+        variance = np.einsum("i,nij,j->n", axis, np.asarray(covariances, np.float64), axis)
+    return np.sqrt(np.where(np.isnan(variance), np.inf, variance))
+
+
+def exact_map_shares(rel_sigmas, thresholds: Sequence[float] = REL_THRESHOLDS) -> dict:
+    """What a depth map without error would score against tie points whose relative depth
+    errors are Gaussian with standard deviations ``rel_sigmas`` (N,): ``{"within_<t>pct": mean
+    of P(|e| <= t)}`` per threshold (NaN for no point), the ceiling of ``error_summary``'s shares."""
+    sigma = np.asarray(rel_sigmas, dtype=np.float64)
+    out = {}
+    for t in thresholds:
+        with np.errstate(divide="ignore"):
+            p = _erf(t / (np.sqrt(2) * sigma)).astype(np.float64)   # sigma 0: erf(inf) = 1
+        out[f"within_{t * 100:g}pct"] = float(np.mean(p)) if len(sigma) else float("nan")
+    return out
 
 
 def error_summary(errors, thresholds: Sequence[float] = REL_THRESHOLDS) -> dict:

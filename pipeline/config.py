@@ -38,6 +38,7 @@ from model.narrow import NarrowSampling
 from model.inference import REFINEMENTS
 from model.precision import Precision
 from model.planesweep import PlaneSweepConfig
+from pipeline.scene.view_selection import DEPTH_RANGE_MARGIN
 from tiling import TilingConfig
 from tiling.ground import UpMethod
 
@@ -57,6 +58,11 @@ class SceneSection:
     or WKT): a projected CRS in metres with Z up (MVSNet cams in UTM, a COLMAP model aligned
     to GPS). Products (LAZ, DSM, orthophoto) are then in its XY with Z up; None = a local
     ground frame from the cameras, and the products' metadata says "local"."""
+    depth_range_margin: float = DEPTH_RANGE_MARGIN
+    """COLMAP scenes: each view's depth range is its sparse points' 1st-99th percentile
+    depths, the lower one times (1 - margin) and the upper one times (1 + margin); COLMAP's own
+    is 0.25. A narrower range gives finer depth steps for the same D; depths outside it are lost.
+    Other layouts carry their ranges in their cameras."""
 
     def __post_init__(self) -> None:
         if isinstance(self.size_multiple, bool) or not (isinstance(self.size_multiple, int)
@@ -71,6 +77,10 @@ class SceneSection:
                              f"scene.size_multiple ({self.size_multiple}), got {size!r}")
         if self.crs is not None:
             crs_wkt(self.crs)   # validates
+        margin = self.depth_range_margin
+        if isinstance(margin, bool) or not isinstance(margin, (int, float)) or not 0 <= margin < 1:
+            raise ValueError(f"scene.depth_range_margin: expected a number in [0, 1), got "
+                             f"{margin!r}")
 
 
 def crs_wkt(crs: str) -> str:

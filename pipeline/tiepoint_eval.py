@@ -12,6 +12,10 @@ model's and the views' poses (``model_to_scene_shift``: the recentring, whatever
 ``fusion.tiepoints.view_errors`` scores the raw depth (``depth``), the filtered depth
 (``filtered_depth`` where ``mask``: its ``share_with_depth`` is the share of tie points the
 filter kept) and the flat-plane oracle; the overall figures pool every (view, tie point) pair.
+Tie points carry their own error: each one's depth standard deviation in each view comes from
+its triangulation (``fusion.tiepoints.triangulation_covariances``, image noise from the model's
+residuals), which gives the ceiling an exact depth map would reach and a second score on the
+precise tie points alone (``PRECISE_REL_SIGMA``).
 When the run has its merged cloud (``OUT/merged.ply``), ``cloud`` scores it at the tie points
 (``fusion.tiepoint_cloud``): the share of fused points near a tie point that lie within tau of
 its surface (a plane through its neighbouring tie points), tau one ground sample distance of
@@ -28,7 +32,9 @@ from pathlib import Path, PurePosixPath
 import numpy as np
 
 from fusion.tiepoint_cloud import cloud_precision_at_tiepoints
-from fusion.tiepoints import PLANE, REL_THRESHOLDS, error_summary, view_errors
+from fusion.tiepoints import (PLANE, REL_THRESHOLDS, depth_sigmas, error_summary,
+                              exact_map_shares, pixel_sigma, triangulation_covariances,
+                              view_errors)
 from pipeline.scene import Scene
 
 MIN_TRACK_LENGTH = 3
@@ -39,6 +45,13 @@ has depth."""
 CLOUD_PLANE_NEIGHBORS = 8
 """A tie point's surface is the plane through this many nearest other tie points (a scene with
 no more tie points than this gets no cloud score)."""
+RECORDED_BEFORE_MARGIN = 0.25
+"""``scene.depth_range_margin`` of runs recorded before the setting existed (the COLMAP reader's
+fixed x0.75 / x1.25), so that their scene reads again as they read it."""
+PRECISE_REL_SIGMA = 0.001
+"""A tie point counts as precise in a view where its own depth standard deviation (from its
+triangulation) is at most this share of its depth: an exact depth map would find 98.8% of such
+points within 0.25%."""
 PRINTED_VIEWS = 50
 """``tiepoint_table`` lists at most this many views (the JSON holds all)."""
 
@@ -48,7 +61,7 @@ def _run_scene(out: Path):
     from configs.loader import build_dataclass
     from pipeline.config import SceneSection
     from pipeline.fingerprint import scene_fingerprint
-    from pipeline.scene.readers import detect_layout, read_scene
+    from pipeline.scene.readers import detect_layout, read_run_scene
     from pipeline.run_folder import RUN_STATE_FILE, WORK_DIR, read_run_state
     from pipeline.stages.registry import REGISTRY
     from pipeline.store import RunStore
@@ -71,10 +84,11 @@ def _run_scene(out: Path):
         raise ValueError(f"{scene_path}: a {layout} scene has no SfM tie "
                          "points; --tiepoints expects a COLMAP scene (cameras, images and "
                          "points3D .bin|txt in sparse/, sparse/0/ or the folder itself)")
-    section = build_dataclass(SceneSection, store.config.get("scene") or {},
+    recorded_section = {"depth_range_margin": RECORDED_BEFORE_MARGIN,
+                        **(store.config.get("scene") or {})}
+    section = build_dataclass(SceneSection, recorded_section,
                               where=f"{store.zarr_path} config scene")
-    scene = read_scene(scene_path, work_dir=out.resolve() / WORK_DIR,
-                       max_size=section.max_size_px, multiple=section.size_multiple)
+    scene = read_run_scene(scene_path, section, work_dir=out.resolve() / WORK_DIR)
     recorded = store.recorded_fingerprints().get("infer", {}).get("scene")
     if recorded != scene_fingerprint(scene):
         raise ValueError(f"{scene_path}: differs from the scene the run {out} was made of (its "
@@ -113,6 +127,45 @@ def model_to_scene_shift(model_cams_from_world, scene_cams_from_world, where: Pa
     return shift
 
 
+def _tracked_points(rec, min_track_length: int) -> list:
+    """The model's points3D seen by at least ``min_track_length`` images, by point id: the tie
+    points, in the order ``read_tie_points`` and ``read_tie_point_covariances`` give them."""
+    return [point for _, point in sorted(rec.points3D.items(), key=lambda item: item[0])
+            if point.track.length() >= min_track_length]
+
+
+def read_tie_point_covariances(model_dir: Path, min_track_length: int = MIN_TRACK_LENGTH
+                               ) -> tuple[np.ndarray, float]:
+    """(covariances (P, 3, 3), sigma_px): each tie point's triangulation covariance
+    (``fusion.tiepoints.triangulation_covariances``; the order of ``read_tie_points``) from all
+    its observations in the model, with the image noise ``sigma_px`` that the residuals of
+    every tracked point of the model give (``fusion.tiepoints.pixel_sigma``)."""
+    from pipeline.pycolmap_import import pycolmap
+
+    rec = pycolmap.Reconstruction(str(model_dir))
+    image_ids = sorted(i for i, img in rec.images.items() if img.has_pose)
+    slot = {i: k for k, i in enumerate(image_ids)}
+    K = np.stack([np.asarray(rec.cameras[rec.images[i].camera_id].calibration_matrix())
+                  for i in image_ids]).reshape(-1, 3, 3)
+    cams = np.tile(np.eye(4), (len(image_ids), 1, 1))
+    for i in image_ids:
+        cams[slot[i], :3, :4] = rec.images[i].cam_from_world().matrix()
+    points = _tracked_points(rec, 2)   # every point with a residual feeds the noise estimate
+    xyz = np.array([p.xyz for p in points], dtype=np.float64).reshape(-1, 3)
+    point_idx, image_idx, observed = [], [], []
+    for k, point in enumerate(points):
+        for element in point.track.elements:
+            point_idx.append(k)
+            image_idx.append(slot[element.image_id])
+            observed.append(rec.images[element.image_id].points2D[element.point2D_idx].xy)
+    point_idx, image_idx = np.asarray(point_idx, np.int64), np.asarray(image_idx, np.int64)
+    observed = np.asarray(observed, dtype=np.float64).reshape(-1, 2)
+    sigma_px = pixel_sigma(xyz, point_idx, image_idx, observed, K, cams)
+    covariances = triangulation_covariances(xyz, point_idx, image_idx, K, cams, sigma_px)
+    tie = np.array([p.track.length() >= min_track_length for p in points], dtype=bool)
+    return covariances[tie], sigma_px
+
+
 def read_tie_points(scene: Scene, model_dir: Path, image_dir: Path,
                     min_track_length: int = MIN_TRACK_LENGTH):
     """(points_world (P, 3), point_idx (M,), view_idx (M,)): the model's points seen by at
@@ -126,9 +179,7 @@ def read_tie_points(scene: Scene, model_dir: Path, image_dir: Path,
     view_of_image = {i: view_of_name[img.name] for i, img in rec.images.items()
                      if img.name in view_of_name}
     xyz, point_idx, view_idx = [], [], []
-    for _, point in sorted(rec.points3D.items(), key=lambda item: item[0]):
-        if point.track.length() < min_track_length:
-            continue
+    for point in _tracked_points(rec, min_track_length):
         views = sorted({view_of_image[e.image_id] for e in point.track.elements
                         if e.image_id in view_of_image})
         point_idx.extend([len(xyz)] * len(views))
@@ -191,8 +242,13 @@ def evaluate_tiepoints(out: str | os.PathLike, min_track_length: int = MIN_TRACK
     """The run's depth maps at the tie points of its scene, per view and pooled over views.
 
     Returns ``{"run", "scene", "model", "min_track_length", "thresholds", "num_tie_points",
-    "num_observations", "num_views", "skipped_views", "overall", "per_view", "cloud"}``:
+    "num_observations", "num_views", "skipped_views", "overall", "tie_point_noise",
+    "per_view", "cloud"}``:
     ``cloud`` is ``cloud_at_tiepoints`` (tau ``cloud_tau_m``, default one GSD) or None;
+    ``tie_point_noise`` holds the model's image noise ``sigma_px``, the median relative depth
+    standard deviation of the scored tie points (``read_tie_point_covariances``), the shares an
+    exact depth map would score (``exact_maps``) and ``precise``: ``overall`` on the (view, tie
+    point) pairs whose own relative depth standard deviation is at most ``PRECISE_REL_SIGMA``;
     ``overall`` and
     each ``per_view`` entry (``view``, ``name``, ``num_observed``) hold an
     ``fusion.tiepoints.error_summary`` for each of ``MAPS`` and for ``"plane"``;
@@ -203,29 +259,44 @@ def evaluate_tiepoints(out: str | os.PathLike, min_track_length: int = MIN_TRACK
     scene_path, scene, store = _run_scene(out)
     model_dir, image_dir = _model_folders(scene, scene_path, out)
     points, point_idx, view_idx = read_tie_points(scene, model_dir, image_dir, min_track_length)
+    covariances, sigma_px = read_tie_point_covariances(model_dir, min_track_length)
     order = np.argsort(view_idx, kind="stable")
     bounds = np.searchsorted(view_idx[order], np.arange(len(scene) + 1))
     names = (*MAPS, PLANE)
     pooled = {name: [] for name in names}
-    per_view, skipped = [], []
+    pooled_sigma, per_view, skipped = [], [], []
     for v, view in enumerate(scene.views):
         maps = _view_maps(store, v)
         if isinstance(maps, str):
             skipped.append({"view": v, "name": view.name, "reason": maps})
             continue
         observed = point_idx[order[bounds[v]:bounds[v + 1]]]
-        errors = view_errors(points[observed], view.K, view.cam_from_world, maps,
-                             oracle_on=MAPS[0]).errors
+        scored = view_errors(points[observed], view.K, view.cam_from_world, maps,
+                             oracle_on=MAPS[0])
+        errors = scored.errors
+        pooled_sigma.append(depth_sigmas(covariances[observed[scored.index]],
+                                         view.cam_from_world) / scored.tie_depth)
         for name in names:
             pooled[name].append(errors[name])
         per_view.append({"view": v, "name": view.name, "num_observed": len(observed),
                          **{name: error_summary(errors[name]) for name in names}})
-    overall = {name: error_summary(np.concatenate(pooled[name]) if pooled[name] else np.zeros(0))
-               for name in names}
+    pooled = {name: np.concatenate(found) if found else np.zeros(0)
+              for name, found in pooled.items()}
+    rel_sigma = np.concatenate(pooled_sigma) if pooled_sigma else np.zeros(0)
+    overall = {name: error_summary(pooled[name]) for name in names}
+    precise = rel_sigma <= PRECISE_REL_SIGMA
+    scored_first = ~np.isnan(pooled[MAPS[0]])
     return {"run": str(out), "scene": str(scene_path), "model": str(model_dir),
             "min_track_length": int(min_track_length), "thresholds": list(REL_THRESHOLDS),
             "num_tie_points": len(points), "num_observations": len(point_idx),
             "num_views": len(per_view), "skipped_views": skipped, "overall": overall,
+            "tie_point_noise": {
+                "sigma_px": sigma_px,
+                "median_rel_depth_sigma": (float(np.median(rel_sigma[scored_first]))
+                                           if scored_first.any() else float("nan")),
+                "exact_maps": exact_map_shares(rel_sigma[scored_first]),
+                "precise_rel_sigma": PRECISE_REL_SIGMA,
+                "precise": {name: error_summary(pooled[name][precise]) for name in names}},
             "per_view": per_view,
             "cloud": cloud_at_tiepoints(out, scene, store, points, cloud_tau_m)}
 
@@ -251,6 +322,21 @@ def tiepoint_table(result: dict) -> str:
                  *(_pct(s[f"within_{p}pct"]) for p in pcts), _pct(s[f"over_{top}pct"]),
                  f"{s['median_rel_error']:.2e}"]
         lines.append(f"{labels.get(name, name):16}" + "".join(f"{c:>11}" for c in cells))
+    noise = result.get("tie_point_noise")
+    if noise:
+        exact = noise["exact_maps"]
+        lines.append(f"{'exact maps':16}{'':>11}{'':>11}"
+                     + "".join(f"{_pct(exact[f'within_{p}pct']):>11}" for p in pcts)
+                     + f"   (the ceiling: tie points' own error, image noise "
+                     f"{noise['sigma_px']:.2f} px, median depth sd "
+                     f"{100 * noise['median_rel_depth_sigma']:.3f}%)")
+        limit = f"{100 * noise['precise_rel_sigma']:g}%"
+        lines.append(f"precise tie points (own depth sd <= {limit}):")
+        for name, s in noise["precise"].items():
+            cells = [str(s["num_points"]), _pct(s["share_with_depth"]),
+                     *(_pct(s[f"within_{p}pct"]) for p in pcts), _pct(s[f"over_{top}pct"]),
+                     f"{s['median_rel_error']:.2e}"]
+            lines.append(f"  {labels.get(name, name):14}" + "".join(f"{c:>11}" for c in cells))
     cloud = result.get("cloud")
     if cloud:
         lines.append(f"fused cloud near tie points (tau {cloud['tau']:.3g}, {cloud['tau_source']}):"

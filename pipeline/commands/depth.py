@@ -36,7 +36,7 @@ def run(args: argparse.Namespace) -> int:
 
     from pipeline.image_io import write_png
     from pipeline.inference import DepthInferencer, describe_sweep, resolve_estimator
-    from pipeline.scene.readers import read_scene
+    from pipeline.scene.readers import read_run_scene
 
     overrides = list(args.set or [])
     if args.checkpoint:
@@ -47,8 +47,7 @@ def run(args: argparse.Namespace) -> int:
         overrides.append(f"scene.max_size_px={args.max_size}")
     config = load_run_config(args.config, overrides)
     config = replace(config, model=resolve_estimator(config.model))
-    scene = read_scene(args.scene, work_dir=args.out, max_size=config.scene.max_size_px,
-                       multiple=config.scene.size_multiple)
+    scene = read_run_scene(args.scene, config.scene, work_dir=args.out)
     index = scene.index_of(args.view)
     view = scene.views[index]
     inferencer = DepthInferencer(config.model)

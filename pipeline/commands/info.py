@@ -9,7 +9,7 @@ from collections import Counter
 
 import numpy as np
 
-from pipeline.scene.readers import read_scene
+from pipeline.scene.readers import read_run_scene
 from pipeline.scene.readers.colmap import DistortedModelError, describe_camera
 from pipeline.scene import Scene
 
@@ -84,8 +84,7 @@ def run(args: argparse.Namespace) -> int:
         overrides.append(f"scene.max_size_px={args.max_size}")
     config = load_run_config(args.config, overrides)
     try:
-        scene = read_scene(args.scene, work_dir=args.work_dir, max_size=config.scene.max_size_px,
-                           multiple=config.scene.size_multiple)
+        scene = read_run_scene(args.scene, config.scene, work_dir=args.work_dir)
     except DistortedModelError as error:
         print(describe_distorted_model(error))
         return 0

@@ -355,18 +355,38 @@ def _tiepoint_tables(part: dict) -> Markup:
     if not (isinstance(overall, dict) and isinstance(thresholds, list) and thresholds):
         return table(("metric", "value"), _scalars(part))
     pcts = [f"{t * 100:g}" for t in thresholds]
-    rows = [(_TIEPOINT_ROWS.get(name, name), s.get("num_points"), _pct(s.get("share_with_depth")),
-             *(_pct(s.get(f"within_{p}pct")) for p in pcts), _pct(s.get(f"over_{pcts[-1]}pct")),
-             s.get("median_rel_error")) for name, s in overall.items() if isinstance(s, dict)]
+
+    def rows_of(summaries: dict, suffix: str = "") -> list:
+        return [(_TIEPOINT_ROWS.get(name, name) + suffix, s.get("num_points"),
+                 _pct(s.get("share_with_depth")), *(_pct(s.get(f"within_{p}pct")) for p in pcts),
+                 _pct(s.get(f"over_{pcts[-1]}pct")), s.get("median_rel_error"))
+                for name, s in summaries.items() if isinstance(s, dict)]
+
+    rows = rows_of(overall)
+    noise = part.get("tie_point_noise")
+    noise = noise if isinstance(noise, dict) else {}
+    if isinstance(noise.get("exact_maps"), dict):
+        rows.append(("an exact depth map (the tie points' own error)", None, None,
+                     *(_pct(noise["exact_maps"].get(f"within_{p}pct")) for p in pcts), None,
+                     None))
+    limit = noise.get("precise_rel_sigma")
+    if isinstance(noise.get("precise"), dict) and isinstance(limit, (int, float)):
+        rows += rows_of(noise["precise"], f", precise tie points (own depth sd <= {100 * limit:g}%)")
     body = table(("", "points", "with depth", *(f"within {p}%" for p in pcts),
                   f"over {pcts[-1]}%", "median rel. error"), rows)
     body += para("Relative depth error |d - d_tie| / d_tie at the pixels of the SfM tie points "
                  f"(seen by {part.get('min_track_length')} or more images; no ground truth). "
                  "The plane fitted to each view's own tie points scores what a flat field would: "
                  "a depth map is only as good as its margin over it. The filtered depth's "
-                 '"with depth" is the share of tie points the filter kept.')
+                 '"with depth" is the share of tie points the filter kept. Tie points have '
+                 "errors of their own (from their triangulation, with the image noise of the "
+                 "model's residuals): the exact-map row is what depth maps without any error "
+                 "would score, and the precise rows score only the tie points whose own depth "
+                 "is that precise.")
     body += table(("metric", "value"), _scalars(
-        {k: v for k, v in part.items() if k not in ("overall", "per_view", "thresholds")}))
+        {k: v for k, v in part.items()
+         if k not in ("overall", "per_view", "thresholds", "tie_point_noise")}
+        | {k: v for k, v in noise.items() if k in ("sigma_px", "median_rel_depth_sigma")}))
     if isinstance(per_view, list) and per_view:
         shown = [e for e in per_view[:MAX_TIEPOINT_VIEWS] if isinstance(e, dict)]
         names = list(overall)

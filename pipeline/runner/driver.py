@@ -207,7 +207,7 @@ def prepare_run(scene_path: str | os.PathLike, out: str | os.PathLike, config: R
     and ``restart_from`` does not cover them, and ValueError when another driver is running.
     """
     from pipeline.inference import resolve_estimator
-    from pipeline.scene.readers import read_scene
+    from pipeline.scene.readers import read_run_scene
 
     config = replace(config, model=resolve_estimator(config.model))
     location = _location(out)
@@ -225,8 +225,7 @@ def prepare_run(scene_path: str | os.PathLike, out: str | os.PathLike, config: R
     work_dir = work_folder(out)
     created = location.is_local and not out.exists()
     try:   # a scene refused here leaves no folder behind (undistorting may have made one)
-        scene = read_scene(scene_path, work_dir=work_dir, max_size=config.scene.max_size_px,
-                           multiple=config.scene.size_multiple)
+        scene = read_run_scene(scene_path, config.scene, work_dir=work_dir)
         if len(scene) == 0:
             raise ValueError(f"scene {scene_path} has no views")
         height, width = scene_size(scene)

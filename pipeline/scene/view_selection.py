@@ -24,6 +24,12 @@ PAIRS_PER_BATCH = 4_000_000
 # Accumulate scores in a dense (V, V) array up to this many entries, else sort-and-reduce.
 DENSE_MAX_ENTRIES = 1 << 24
 
+DEPTH_RANGE_MARGIN = 0.1
+"""Default widening of a view's sparse-point depth percentiles into its depth range
+(``scene.depth_range_margin`` sets it per run). COLMAP's own is 0.25 (x0.75 / x1.25); 0.1 gives
+1.8x finer depth steps on the caliterra photos with no filtered depth lost, and on synthetic
+surveys 0.29% of true depths outside the range (``bench/depth_ranges.py``)."""
+
 
 def _check_observations(points_world, point_idx, view_idx, num_views: int):
     points_world = np.asarray(points_world, dtype=np.float64)
@@ -159,15 +165,16 @@ def select_views(points_world: np.ndarray, point_idx: np.ndarray, view_idx: np.n
 def depth_ranges_from_points(points_world: np.ndarray, point_idx: np.ndarray,
                              view_idx: np.ndarray, cams_from_world: np.ndarray,
                              percentiles: tuple[float, float] = (1.0, 99.0),
-                             margin: float = 0.25) -> np.ndarray:
+                             margin: float = DEPTH_RANGE_MARGIN) -> np.ndarray:
     """Per-view depth range from the depths of the sparse points each view observes.
 
     Args:
         points_world: (P, 3); point_idx, view_idx: (M,) observations;
         cams_from_world: (V, 4, 4) world-to-camera transforms.
         percentiles: low / high percentile of the observed depths (numpy's linear interpolation).
-        margin: the range is ``[p_low * (1 - margin), p_high * (1 + margin)]``; the default 0.25
-            is COLMAP's own x0.75 / x1.25 widening; 0 gives the bare percentiles.
+        margin: the range is ``[p_low * (1 - margin), p_high * (1 + margin)]``
+            (``DEPTH_RANGE_MARGIN`` by default; COLMAP's own is 0.25); 0 gives the bare
+            percentiles.
     Returns:
         (V, 2) float64 ``[depth_min, depth_max]``; NaN for a view with no observed point in front.
     """

@@ -59,14 +59,13 @@ def task_report(stage: str, key: str, started: float, clock: float, **fields) ->
 
 def worker_scene(ctx: RunContext):
     """The run's ``Scene``, read once per process; RuntimeError when it changed on disk."""
-    from pipeline.scene.readers import read_scene
+    from pipeline.scene.readers import read_run_scene
 
     section = ctx.config.scene
     key = (ctx.scene_path, ctx.work_dir, section, ctx.scene_fingerprint)
     with _CACHE_LOCK:
         if key not in _SCENES:
-            scene = read_scene(ctx.scene_path, work_dir=ctx.work_dir,
-                               max_size=section.max_size_px, multiple=section.size_multiple)
+            scene = read_run_scene(ctx.scene_path, section, work_dir=ctx.work_dir)
             if scene_fingerprint(scene) != ctx.scene_fingerprint:
                 raise RuntimeError(f"scene {ctx.scene_path} changed on disk since the run started "
                                    "(its cameras, sizes or pairs differ); start the run again")

@@ -7,8 +7,9 @@ import cv2
 import numpy as np
 import pytest
 
-from fusion.tiepoints import (error_summary, fit_plane, nearest_pixels, plane_depths,
-                              project_points, relative_errors, view_errors)
+from fusion.tiepoints import (depth_sigmas, error_summary, exact_map_shares, fit_plane,
+                              nearest_pixels, pixel_sigma, plane_depths, project_points,
+                              relative_errors, triangulation_covariances, view_errors)
 
 H, W = 48, 64
 K = np.array([[60.0, 0.0, 31.5], [0.0, 58.0, 23.25], [0.0, 0.0, 1.0]])
@@ -160,3 +161,95 @@ def test_relative_errors_and_inputs_checked():
                     {"depth": np.ones((H, W)), "filtered": np.ones((H, W + 1))}, "depth")
     with pytest.raises(ValueError, match=r"\(N, 3\)"):
         project_points(np.zeros((4, 2)), K, np.eye(4))
+
+
+# --- the tie points' own error: triangulation covariance, image noise, exact-map shares ---
+
+def _looking_at(center: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """cam_from_world (4, 4) of a camera at ``center`` whose z axis points at ``target``."""
+    z = (target - center) / np.linalg.norm(target - center)
+    x = np.cross([0.0, 1.0, 0.0], z)
+    x /= np.linalg.norm(x)
+    R = np.stack([x, np.cross(z, x), z])
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, -R @ center
+    return T
+
+
+def _triangulate(observed: np.ndarray, Ks, Ts, start: np.ndarray, iterations: int = 6):
+    """Least-squares points (N, 3) from ``observed`` (N, C, 2) pixels in C cameras (Gauss-Newton
+    from ``start`` (N, 3)), as an SfM model's bundle adjustment leaves its points."""
+    X = start.copy()
+    for _ in range(iterations):
+        JtJ, Jtr = np.zeros((len(X), 3, 3)), np.zeros((len(X), 3))
+        for c, (k, t) in enumerate(zip(Ks, Ts)):
+            cam = X @ t[:3, :3].T + t[:3, 3]
+            x, y, z = cam.T
+            uv = np.stack([k[0, 0] * x / z + k[0, 2], k[1, 1] * y / z + k[1, 2]], 1)
+            d = np.zeros((len(X), 2, 3))
+            d[:, 0, 0], d[:, 0, 2] = k[0, 0] / z, -k[0, 0] * x / z**2
+            d[:, 1, 1], d[:, 1, 2] = k[1, 1] / z, -k[1, 1] * y / z**2
+            J = d @ t[:3, :3]
+            JtJ += np.einsum("nki,nkj->nij", J, J)
+            Jtr += np.einsum("nki,nk->ni", J, observed[:, c] - uv)
+        X = X + np.linalg.solve(JtJ, Jtr[..., None])[..., 0]
+    return X
+
+
+def _rig(baseline: float):
+    """Three cameras 100 m above a point at the origin, ``baseline`` apart on a line."""
+    target = np.zeros(3)
+    Ts = [_looking_at(np.array([b, 0.0, -100.0]), target) for b in (-baseline, 0.0, baseline)]
+    return target, [K] * 3, Ts
+
+
+def test_triangulation_covariance_predicts_the_depth_scatter_of_noisy_triangulations():
+    sigma_px, trials = 0.5, 4000
+    rng = np.random.default_rng(3)
+    predicted = {}
+    for baseline in (5.0, 30.0):
+        target, Ks, Ts = _rig(baseline)
+        clean = np.stack([project_points(target[None], k, t)[0][0] for k, t in zip(Ks, Ts)])
+        observed = clean + rng.normal(0, sigma_px, (trials, 3, 2))
+        X = _triangulate(observed, Ks, Ts, np.repeat(target[None], trials, 0))
+        depth_scatter = np.std(X @ Ts[1][2, :3] + Ts[1][2, 3])
+        cov = triangulation_covariances(target[None], [0, 0, 0], [0, 1, 2], np.stack(Ks),
+                                        np.stack(Ts), sigma_px)
+        predicted[baseline] = depth_sigmas(cov, Ts[1])[0]
+        assert predicted[baseline] == pytest.approx(depth_scatter, rel=0.05)
+    # depth precision grows with the baseline (about in proportion, for small angles)
+    assert predicted[5.0] / predicted[30.0] == pytest.approx(6.0, rel=0.1)
+
+
+def test_a_point_seen_once_has_no_depth_precision_and_an_exact_map_cannot_match_it():
+    target, Ks, Ts = _rig(10.0)
+    cov = triangulation_covariances(target[None], [0], [1], np.stack(Ks), np.stack(Ts), 0.5)
+    assert np.isinf(depth_sigmas(cov, Ts[1])).all()
+    assert exact_map_shares(depth_sigmas(cov, Ts[1]))["within_1pct"] == 0.0
+
+
+def test_pixel_sigma_recovers_the_image_noise_of_triangulated_points():
+    _, Ks, Ts = _rig(20.0)
+    rng = np.random.default_rng(5)
+    truth = rng.uniform([-8, -8, -5], [8, 8, 5], (600, 3))
+    sigma_px = 0.4
+    observed = np.stack([project_points(truth, k, t)[0] for k, t in zip(Ks, Ts)], 1)
+    observed += rng.normal(0, sigma_px, observed.shape)
+    X = _triangulate(observed, Ks, Ts, truth)
+    point_idx = np.repeat(np.arange(len(X)), 3)
+    image_idx = np.tile(np.arange(3), len(X))
+    found = pixel_sigma(X, point_idx, image_idx, observed.reshape(-1, 2), np.stack(Ks),
+                        np.stack(Ts))
+    # the plain RMS would be sqrt(1/2) of it: 3 of each point's 6 residuals are fitted away
+    assert found == pytest.approx(sigma_px, rel=0.05)
+
+
+def test_exact_map_shares_are_the_shares_gaussian_tie_point_errors_give():
+    rng = np.random.default_rng(11)
+    sigmas = rng.choice([0.0, 0.0004, 0.001, 0.003], size=200_000)
+    errors = np.abs(rng.normal(0.0, 1.0, sigmas.size) * sigmas)
+    shares = exact_map_shares(sigmas)
+    for t in (0.001, 0.0025, 0.005, 0.01):
+        assert shares[f"within_{t * 100:g}pct"] == pytest.approx(np.mean(errors <= t), abs=0.004)
+    assert exact_map_shares(np.zeros(3))["within_0.1pct"] == 1.0
+    assert np.isnan(exact_map_shares(np.zeros(0))["within_1pct"])

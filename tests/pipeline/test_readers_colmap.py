@@ -8,6 +8,7 @@ import pytest
 from pipeline.scene import readers
 from pipeline.image_io import read_image
 from pipeline.scene.readers import detect_layout, read_scene
+from pipeline.scene.view_selection import DEPTH_RANGE_MARGIN
 
 POINTS = np.array([[0.0, 0.0, 6.0], [-2.0, 1.2, 6.5], [2.1, -1.4, 5.5], [0.2, 1.6, 7.0],
                    [-1.8, -1.5, 6.2], [2.0, 0.9, 5.8]])
@@ -85,10 +86,30 @@ def test_colmap_model_projects_points_to_colmap_pixels_minus_half(tmp_path, fmt,
         assert (view.width, view.height) == CAMERAS[[1, 2, 1, 2][i]][1:3]
         assert view.image_path == tmp_path / "images" / f"img{i}.png"
         if i < 3:
-            expected = np.percentile(depth, [1, 99]) * [0.75, 1.25]
+            expected = np.percentile(depth, [1, 99]) * [1 - DEPTH_RANGE_MARGIN,
+                                                        1 + DEPTH_RANGE_MARGIN]
             np.testing.assert_allclose([view.depth_min, view.depth_max], expected, rtol=1e-12)
             assert sorted(j for j, _ in view.neighbors) == sorted({0, 1, 2} - {i})
     assert scene.views[3].neighbors == () and scene.views[3].depth_min is None
+
+
+def test_run_config_margin_sets_the_depth_ranges_and_the_fingerprint(tmp_path):
+    from pipeline.config import SceneSection
+    from pipeline.fingerprint import scene_fingerprint
+    from pipeline.scene.readers import read_run_scene
+
+    _build_model(tmp_path / "sparse", tmp_path / "images", CAMERAS, [1, 2, 1])
+    scenes = {m: read_run_scene(tmp_path, SceneSection(max_size_px=None, size_multiple=1,
+                                                       depth_range_margin=m))
+              for m in (0.25, 0.1, 0.0)}
+    for margin, scene in scenes.items():
+        for view in scene.views:
+            _, depth = _project(view, POINTS)
+            expected = np.percentile(depth, [1, 99]) * [1 - margin, 1 + margin]
+            np.testing.assert_allclose([view.depth_min, view.depth_max], expected, rtol=1e-12)
+    assert len({scene_fingerprint(s) for s in scenes.values()}) == 3
+    with pytest.raises(ValueError, match="scene.depth_range_margin"):
+        SceneSection(depth_range_margin=1.0)
 
 
 def test_model_folder_given_directly_with_images_beside(tmp_path):

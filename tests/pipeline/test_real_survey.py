@@ -81,10 +81,18 @@ def test_the_depth_maps_reproduce_the_tie_points(survey, capsys):
     _, _, out = survey
     capsys.readouterr()
     assert main(["eval", "--tiepoints", str(out)]) == 0
-    overall = json.loads(capsys.readouterr().out)["tiepoints"]["overall"]
+    result = json.loads(capsys.readouterr().out)["tiepoints"]
+    overall = result["overall"]
     # the plane sweep at 160x120 with 24 depths (about 1 % of depth per step here): measured
     # 0.16 within 0.25 %, 0.60 within 1 %, every tie point with a depth
     depth = overall["depth"]
     print(overall)
     assert depth["share_with_depth"] > 0.99
     assert depth["within_1pct"] > 0.5 and depth["within_0.25pct"] > 0.12
+    # the tie points' own error, from SfM's residuals at 480 px (measured: 0.25 px, a median
+    # depth sd of 0.16 %): what an exact depth map would score (0.82 within 0.25 %), above the
+    # plane sweep's shares
+    noise = result["tie_point_noise"]
+    assert 0.05 < noise["sigma_px"] < 1.0
+    for key, ceiling in noise["exact_maps"].items():
+        assert depth[key] < ceiling <= 1.0

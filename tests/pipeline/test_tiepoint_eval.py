@@ -110,6 +110,12 @@ def test_shares_are_exact_through_resize_crop_and_recentring(tmp_path):
             overall["filtered_depth"]["within_0.1pct"]) == (18, 4 / 18, 13 / 18)
     plane = overall["plane"]
     assert plane["num_with_depth"] == 19 and 0 <= plane["within_1pct"] <= 1
+    # the model's keypoints are exact projections: tie points without error of their own, so
+    # an exact map would score 1 and every pair is precise
+    noise = result["tie_point_noise"]
+    assert noise["sigma_px"] < 1e-6 and noise["median_rel_depth_sigma"] < 1e-6
+    assert set(noise["exact_maps"].values()) == {1.0}
+    assert noise["precise"] == overall
 
 
 def test_a_distorted_model_is_scored_in_the_undistorted_model_the_run_read(tmp_path):

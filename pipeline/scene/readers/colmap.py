@@ -26,7 +26,8 @@ from pipeline.io.atomic import write_text_atomic
 from pipeline.pycolmap_import import pycolmap
 from pipeline.scene import Scene, View
 from pipeline.sfm.workspace import read_georeference
-from pipeline.scene.view_selection import depth_ranges_from_points, select_views
+from pipeline.scene.view_selection import (DEPTH_RANGE_MARGIN, depth_ranges_from_points,
+                                           select_views)
 
 log = logging.getLogger(__name__)
 
@@ -181,8 +182,10 @@ def _observations(rec: pycolmap.Reconstruction, view_of_image: dict[int, int]):
 
 
 def read_colmap(root: str | Path, work_dir: str | Path | None = None,
-                num_neighbors: int = 10) -> Scene:
-    """Read a COLMAP model into a Scene (undistorting into ``work_dir`` when needed)."""
+                num_neighbors: int = 10, depth_margin: float = DEPTH_RANGE_MARGIN) -> Scene:
+    """Read a COLMAP model into a Scene (undistorting into ``work_dir`` when needed); each
+    view's depth range is its sparse points' 1-99% depths widened by ``depth_margin``
+    (``depth_ranges_from_points``)."""
     root = Path(root)
     found = find_colmap_model(root)
     if found is None:
@@ -230,7 +233,8 @@ def read_colmap(root: str | Path, work_dir: str | Path | None = None,
     points, point_idx, view_idx = _observations(rec, view_of_image)
     centers = -np.einsum("vji,vj->vi", cams_from_world[:, :3, :3], cams_from_world[:, :3, 3])
     neighbors = select_views(points, point_idx, view_idx, centers, num_neighbors)
-    ranges = depth_ranges_from_points(points, point_idx, view_idx, cams_from_world)
+    ranges = depth_ranges_from_points(points, point_idx, view_idx, cams_from_world,
+                                      margin=depth_margin)
 
     views = []
     for k, img in enumerate(images):
