@@ -109,6 +109,72 @@ def rotation_to_z(up: np.ndarray) -> np.ndarray:
     return np.eye(3) + sin * cross + (1 - cos) * cross @ cross
 
 
+FLIGHT_PLANE_TOLERANCE = 0.01
+"""A camera centre lies in the flight plane when it is within this share of the block's extent
+of it (1.4 m over a 140 m block)."""
+FLIGHT_PLANE_MIN_SHARE = 0.6
+"""The flight plane gives the up direction only when this share of the cameras lies in it."""
+FLIGHT_PLANE_MAX_TILT_DEG = 20.0
+"""... and when its normal is within this angle of the cameras' mean anti-viewing direction."""
+
+
+def flight_plane_up(centres: np.ndarray, view_up: np.ndarray, trials: int = 300, seed: int = 0
+                    ) -> tuple[np.ndarray, np.ndarray] | None:
+    """The up direction of a block flown level: the normal of the plane most camera centres lie
+    in, robust to a climb, a descent or a stray photo off it.
+
+    A drone on altitude hold keeps its cameras in one horizontal plane to within a metre or so,
+    while its camera's mean viewing direction is off nadir by the airframe's pitch in flight
+    (a few degrees: on the caliterra photos 3.2 degrees). RANSAC over triples of centres picks
+    the plane with the most centres within ``FLIGHT_PLANE_TOLERANCE`` of the block's extent;
+    least squares on those gives the normal, oriented like ``view_up`` (3,) (minus the mean
+    viewing direction).
+
+    Args: centres (N, 3) camera centres, any units.
+    Returns: (up (3,) unit, in_plane (N,) bool), or None when the block gives no such plane:
+    fewer than 4 centres, centres along a line (a single strip leaves the roll free), fewer than
+    ``FLIGHT_PLANE_MIN_SHARE`` of them in one plane (terrain following, a 3D orbit), or a normal
+    more than ``FLIGHT_PLANE_MAX_TILT_DEG`` from ``view_up``.
+    """
+    c = np.asarray(centres, np.float64)
+    view_up = np.asarray(view_up, np.float64) / np.linalg.norm(view_up)
+    n = len(c)
+    if n < 4:
+        return None
+    centred = c - c.mean(axis=0)
+    _, spread, axes = np.linalg.svd(centred, full_matrices=False)
+    if spread[0] <= 0 or spread[1] < 0.1 * spread[0]:
+        return None
+    extent = float(np.ptp(centred @ axes[0]))      # the block's length along its main axis
+    tolerance = FLIGHT_PLANE_TOLERANCE * extent
+    rng = np.random.default_rng(seed)
+    best = np.zeros(n, dtype=bool)
+    for triple in (rng.choice(n, 3, replace=False) for _ in range(trials)):
+        a, b, d = c[triple]
+        normal = np.cross(b - a, d - a)
+        length = np.linalg.norm(normal)
+        if length < 1e-12 * extent ** 2:
+            continue
+        in_plane = np.abs((c - a) @ (normal / length)) <= tolerance
+        if in_plane.sum() > best.sum():
+            best = in_plane
+    if best.sum() < max(4, FLIGHT_PLANE_MIN_SHARE * n):
+        return None
+    for _ in range(3):   # least squares on the inliers, then the inliers of that plane
+        centre = c[best].mean(axis=0)
+        sv, vt = np.linalg.svd(c[best] - centre, full_matrices=False)[1:]
+        if sv[1] < 0.1 * sv[0]:
+            return None
+        normal = vt[2] if vt[2] @ view_up >= 0 else -vt[2]
+        refit = np.abs((c - centre) @ normal) <= tolerance
+        if refit.sum() < max(4, FLIGHT_PLANE_MIN_SHARE * n) or np.array_equal(refit, best):
+            break
+        best = refit
+    if np.degrees(np.arccos(np.clip(normal @ view_up, -1.0, 1.0))) > FLIGHT_PLANE_MAX_TILT_DEG:
+        return None
+    return normal, best
+
+
 def _fit_plane_similarity(model_xy: np.ndarray, gps_xy: np.ndarray) -> complex:
     """Least squares ``gps - mean = a (model - mean)`` in complex form: a = scale e^(i angle)."""
     m = model_xy[:, 0] + 1j * model_xy[:, 1]

@@ -275,9 +275,13 @@ class _Phases:
         self.task_log = _TaskLog(run_location(run.ctx.out))
         self.driver_s = DriverTimes()
 
-    def _log_task(self, report: TaskReport) -> None:
-        """One line of ``OUT/tasks.jsonl`` per finished task (the report's timeline)."""
-        self.task_log.add(json.dumps({**asdict(report), "run_started_unix": self.started}))
+    def _log_task(self, outcome: Outcome) -> None:
+        """One line of ``OUT/tasks.jsonl`` per task that finished with a report, written as it
+        finishes (``d2hc status`` takes the stages' rates from them while they run; the
+        report's timeline)."""
+        if outcome.report is not None:
+            self.task_log.add(json.dumps({**asdict(outcome.report),
+                                          "run_started_unix": self.started}))
 
     @property
     def computed_anything(self) -> bool:
@@ -289,7 +293,7 @@ class _Phases:
         if not tasks:
             return []
         started = time.time()
-        bars = Progress(totals, self.progress)
+        bars = Progress(totals, self.progress, on_finished=self._log_task)
         try:
             if self.client is None:
                 outcomes = run_in_process(tasks, bars)
@@ -316,7 +320,6 @@ class _Phases:
                                               "task_s": 0.0})
         if outcome.report is not None:
             self.reports.append(outcome.report)
-            self._log_task(outcome.report)
             entry["computed"] += len(outcome.report.computed)
             entry["skipped"] += len(outcome.report.skipped)
             entry["task_s"] += outcome.report.seconds

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 from pipeline.stages.records import Task, TaskReport
@@ -52,9 +52,13 @@ class Outcome:
 
 
 class Progress:
-    """One tqdm bar per stage: ``totals`` stage -> (keys already done, keys in all)."""
+    """One tqdm bar per stage: ``totals`` stage -> (keys already done, keys in all); and
+    ``on_finished(outcome)``, when given, called for each task as it finishes (the driver's
+    task log, which ``d2hc status`` reads while the phase runs)."""
 
-    def __init__(self, totals: dict[str, tuple[int, int]], enabled: bool):
+    def __init__(self, totals: dict[str, tuple[int, int]], enabled: bool,
+                 on_finished: Callable[[Outcome], None] | None = None):
+        self.on_finished = on_finished
         self.bars = {}
         if enabled:
             from tqdm import tqdm
@@ -64,9 +68,12 @@ class Progress:
                                         unit="key", position=position, leave=True,
                                         dynamic_ncols=True)
 
-    def advance(self, stage: str, count: int) -> None:
+    def finished(self, outcome: Outcome) -> None:
+        stage = outcome.task.stage
         if stage in self.bars:
-            self.bars[stage].update(count)
+            self.bars[stage].update(len(outcome.task.items))
+        if self.on_finished is not None:
+            self.on_finished(outcome)
 
     def close(self) -> None:
         for bar in self.bars.values():
@@ -98,7 +105,7 @@ def run_in_process(tasks: Sequence[Task], progress: Progress | None = None) -> l
             except Exception as exc:
                 log.debug("task %s failed", task.key, exc_info=True)
                 outcomes[task.key] = Outcome(task, None, exc, time.time())
-        progress.advance(task.stage, len(task.items))
+        progress.finished(outcomes[task.key])
     return list(outcomes.values())
 
 
@@ -144,7 +151,7 @@ def run_on_dask(client, tasks: Sequence[Task], progress: Progress | None = None,
                     error = exc
                 outcomes.append(Outcome(task, None, error or RuntimeError(future.status),
                                         time.time()))
-            progress.advance(task.stage, len(task.items))
+            progress.finished(outcomes[-1])
     except BaseException as exc:
         try:
             client.cancel(list(futures.values()))

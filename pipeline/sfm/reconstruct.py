@@ -9,7 +9,9 @@ Steps, each skipped on a rerun when its output is complete (``workspace`` names 
 4. mapping: incremental (or global) mapping; the largest model is kept and every photo left out
    is named with the reason;
 5. georeference: from the photos' GPS in their UTM zone, less a whole-kilometre offset: the
-   model's up (minus the mean viewing direction) turned to +Z, then scale, heading and shift
+   model's up (the normal of the plane a level flight keeps most camera centres in,
+   ``pipeline.georef.flight_plane_up``; else minus the mean viewing direction, which an
+   airframe's pitch tilts by a few degrees) turned to +Z, then scale, heading and shift
    fitted robustly to the horizontal GPS positions and the height shift to their altitudes
    (``pipeline.georef.fit_ground_similarity``: a 3D fit to consumer-GPS altitudes tilts small
    blocks); the residuals are reported (RMS, CE90, LE90). Without GPS the model stays in its
@@ -35,8 +37,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from pipeline.georef import (fit_ground_similarity, kilometre_offset, lonlat_to_crs,
-                             position_residuals, utm_crs)
+from pipeline.georef import (fit_ground_similarity, flight_plane_up, kilometre_offset,
+                             lonlat_to_crs, position_residuals, utm_crs)
 from pipeline.io.atomic import atomic_folder, write_text_atomic
 from pipeline.pycolmap_import import pycolmap
 from pipeline.sfm.options import SfmOptions
@@ -112,6 +114,14 @@ def georeference(rec: "pycolmap.Reconstruction", photos: PhotoFolder,
         cams[k, :3, :4] = img.cam_from_world().matrix()
     centres = np.array([img.projection_center() for img, _ in located])
     up = estimate_up(cams, "view_direction")      # drone photos look down
+    level = flight_plane_up(centres, up)          # ... and fly level: the better vertical
+    if level is None:
+        up_from = "the cameras' mean viewing direction (no level flight plane)"
+    else:
+        tilt = float(np.degrees(np.arccos(np.clip(level[0] @ up, -1.0, 1.0))))
+        up, up_from = level[0], (f"the flight plane ({int(level[1].sum())} of {len(located)} "
+                                 f"cameras; {tilt:.1f} degrees from the mean viewing direction)")
+    log.info("georeference: up is the normal of %s", up_from)
     scale, R, t, inliers = fit_ground_similarity(centres, up, gps - offset,
                                                  options.gps_accuracy_m)
     if inliers.sum() < 3:
@@ -122,7 +132,7 @@ def georeference(rec: "pycolmap.Reconstruction", photos: PhotoFolder,
     centres = np.array([rec.images[img.image_id].projection_center() for img, _ in located])
     residuals = position_residuals(centres, gps - offset)
     residuals["inliers"] = int(inliers.sum())
-    record = {"crs": crs, "offset_m": offset.tolist(), "scale": float(scale),
+    record = {"crs": crs, "offset_m": offset.tolist(), "scale": float(scale), "up_from": up_from,
               "gps_residuals": residuals,
               "positions_m": {img.name: {"camera": c.tolist(), "gps": g.tolist()}
                               for (img, _), c, g in zip(located, centres, gps - offset)},

@@ -122,6 +122,46 @@ def test_the_ground_similarity_recovers_a_known_one_despite_altitude_drift():
     assert r["rms_horizontal_m"] < 1e-6 and r["ce90_m"] < 1e-6
 
 
+def _pattern(tilt_deg: float, climb: int = 6):
+    """A level lawnmower block (4 lines of 8 centres, 80 x 60 m at 100 m) after a ``climb``-photo
+    climb from 40 m, in a model frame turned away from the world (true up = R^T z); the camera
+    looks ``tilt_deg`` off nadir, always towards east, as a pitched airframe's would."""
+    east, north = np.meshgrid(np.arange(8) * 80.0 / 7, np.arange(4) * 20.0)
+    level = np.stack([east.ravel(), north.ravel(), np.full(32, 100.0)], axis=1)
+    takeoff = np.stack([np.zeros(climb), np.linspace(-30, -5, climb),
+                        np.linspace(40.0, 90.0, climb)], axis=1)
+    world = np.r_[takeoff, level]
+    R = rotation_to_z(np.array([0.2, -0.1, 1.0]))      # model = R^T world: true up R^T z
+    t = np.radians(tilt_deg)
+    view = np.array([np.sin(t), 0.0, -np.cos(t)])
+    return world @ R, R.T @ np.array([0.0, 0.0, 1.0]), -(R.T @ view)
+
+
+def test_the_flight_plane_gives_up_where_the_viewing_direction_is_pitched():
+    from pipeline.georef import flight_plane_up
+
+    centres, true_up, view_up = _pattern(tilt_deg=4.0)
+    assert np.degrees(np.arccos(view_up @ true_up)) == pytest.approx(4.0)
+    up, in_plane = flight_plane_up(centres, view_up)
+    assert np.degrees(np.arccos(np.clip(up @ true_up, -1, 1))) < 1e-6   # the climb is left out
+    assert in_plane.tolist() == [False] * 6 + [True] * 32
+
+
+def test_no_flight_plane_for_a_strip_a_terrain_follower_or_a_plane_far_from_the_view():
+    from pipeline.georef import flight_plane_up
+
+    centres, _, view_up = _pattern(tilt_deg=4.0, climb=0)
+    strip = centres[:8]                                  # one flight line: roll is free
+    assert flight_plane_up(strip, view_up) is None
+    rng = np.random.default_rng(2)
+    world = centres @ rotation_to_z(np.array([0.2, -0.1, 1.0])).T
+    hilly = world + np.c_[np.zeros((32, 2)), rng.uniform(-15, 15, 32)]   # terrain following
+    model = hilly @ rotation_to_z(np.array([0.2, -0.1, 1.0]))
+    assert flight_plane_up(model, view_up) is None
+    sideways = np.cross(view_up, [1.0, 0.0, 0.0])        # cameras looking along the block
+    assert flight_plane_up(centres, sideways / np.linalg.norm(sideways)) is None
+
+
 def test_copies_and_features_of_other_settings_are_not_reused(tmp_path):
     from pipeline.sfm.reconstruct import SfmOptions, _start_afresh_if_settings_changed
 

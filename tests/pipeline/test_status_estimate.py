@@ -125,3 +125,45 @@ def test_a_real_run_records_its_slots_and_status_reads_its_tasks(reference_run):
     status = run_status(out, REGISTRY)
     assert _stage(status, "infer").rate_per_s == pytest.approx(2 / per_view)
     assert all(s.eta_s == 0.0 for s in status.stages)   # complete
+
+
+SEEN: list = []
+
+
+def _first(*_):
+    from pipeline.stages.records import TaskReport
+    return TaskReport(stage="infer", key="a", seconds=1.0, computed=(0,))
+
+
+def _second(*_):
+    """Waits (up to 20 s) for the driver to log the first task, and fails if it never does."""
+    from pipeline.stages.records import TaskReport
+    deadline = time.time() + 20
+    while "a" not in SEEN and time.time() < deadline:
+        time.sleep(0.01)
+    if "a" not in SEEN:
+        raise RuntimeError("the first task was not logged while the second ran")
+    return TaskReport(stage="infer", key="b", seconds=1.0, computed=(1,))
+
+
+@pytest.mark.parametrize("where", ["in process", "dask"])
+def test_each_task_is_logged_as_it_finishes_not_when_the_phase_ends(where):
+    """``d2hc status`` reads ``OUT/tasks.jsonl`` while a phase runs (a 40-view infer phase at
+    768 px takes most of an hour): each task reaches the driver's log before the next ends."""
+    from pipeline.runner.execute import Progress, run_in_process, run_on_dask
+    from pipeline.stages.records import Task
+
+    SEEN.clear()
+    tasks = [Task("a", "infer", (0,), _first, ()), Task("b", "infer", (1,), _second, (), ("a",))]
+    progress = Progress({"infer": (0, 2)}, enabled=False,
+                        on_finished=lambda outcome: SEEN.append(outcome.task.key))
+    if where == "in process":
+        outcomes = run_in_process(tasks, progress)
+    else:
+        from distributed import Client
+
+        with Client(processes=False, n_workers=1, threads_per_worker=1,
+                    dashboard_address=None) as client:
+            outcomes = run_on_dask(client, tasks, progress)
+    assert [o.error for o in outcomes] == [None, None]
+    assert SEEN == ["a", "b"]
