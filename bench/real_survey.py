@@ -4,6 +4,7 @@ check and seconds per stage. The photos are read from a folder given on the comm
 the CC0 survey OpenDroneMap-ja/odm_data_caliterra); nothing of it is committed.
 
     python bench/real_survey.py PHOTOS --out /tmp/real --photos 40 [--start 0] [--sfm-size 1600]
+        [--camera-model SIMPLE_RADIAL]
         [--run-size 768] [--estimator network] [--set KEY=VALUE ...] [--skip-run]
 
 ``--set`` settings go to ``d2hc run`` (e.g. ``model.passes=coarse_to_fine``); each combination of
@@ -44,6 +45,8 @@ def main() -> int:
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--photos", dest="count", type=int, default=40)
     parser.add_argument("--sfm-size", type=int, default=1600)
+    parser.add_argument("--camera-model", default=SfmOptions.camera_model,
+                        help="d2hc sfm's lens model (a workspace made with another one is redone)")
     parser.add_argument("--run-size", default="768")
     parser.add_argument("--estimator", default="network", choices=("network", "planesweep"))
     parser.add_argument("--start", type=int, default=0, help="first photo of the block (by name)")
@@ -55,7 +58,8 @@ def main() -> int:
     print(f"cpu flags: {cpu_flags()}")
     folder = block(args.photos, args.count, args.out / "photos", args.start)
     started = time.perf_counter()
-    result = run_sfm(folder, args.out / "ws", SfmOptions(max_size_px=args.sfm_size))
+    result = run_sfm(folder, args.out / "ws", SfmOptions(max_size_px=args.sfm_size,
+                                                         camera_model=args.camera_model))
     sfm_s = time.perf_counter() - started
     r = (result.georeference or {}).get("gps_residuals", {})
     print(f"sfm: {len(result.registered)}/{result.photos} registered "

@@ -58,7 +58,8 @@ class RunStatus:
     failures: tuple[FailureRecord, ...]
     eta_s: float | None
     eta_unknown: tuple[str, ...] = ()
-    """Stages whose remaining time is not known yet (not started): not in ``eta_s``."""
+    """Stages whose remaining time is not known yet (no task of theirs finished in this run):
+    not in ``eta_s``."""
     error: str | None = None
 
 
@@ -177,7 +178,7 @@ def format_status(status: RunStatus, max_failures: int = 20) -> str:
     if status.state == "running":
         line += f", estimated remaining {_duration(status.eta_s)}"
         if status.eta_unknown:
-            line += f" plus {', '.join(status.eta_unknown)} (not started)"
+            line += f" plus {', '.join(status.eta_unknown)} (no task timed yet)"
     lines = [line]
     if status.error:
         lines.append(f"  error: {status.error}")
