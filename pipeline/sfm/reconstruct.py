@@ -121,7 +121,7 @@ def georeference(rec: "pycolmap.Reconstruction", photos: PhotoFolder,
         tilt = float(np.degrees(np.arccos(np.clip(level[0] @ up, -1.0, 1.0))))
         up, up_from = level[0], (f"the flight plane ({int(level[1].sum())} of {len(located)} "
                                  f"cameras; {tilt:.1f} degrees from the mean viewing direction)")
-    log.info("georeference: up is the normal of %s", up_from)
+    log.info("georeference: up from %s", up_from)
     scale, R, t, inliers = fit_ground_similarity(centres, up, gps - offset,
                                                  options.gps_accuracy_m)
     if inliers.sum() < 3:
