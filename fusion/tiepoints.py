@@ -28,11 +28,8 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
-import math
-
 import numpy as np
-
-_erf = np.frompyfunc(math.erf, 1, 1)
+import torch
 
 REL_THRESHOLDS = (0.001, 0.0025, 0.005, 0.01)
 """Relative depth errors the shares are counted at (0.1, 0.25, 0.5 and 1 %)."""
@@ -247,8 +244,8 @@ def exact_map_shares(rel_sigmas, thresholds: Sequence[float] = REL_THRESHOLDS) -
     sigma = np.asarray(rel_sigmas, dtype=np.float64)
     out = {}
     for t in thresholds:
-        with np.errstate(divide="ignore"):
-            p = _erf(t / (np.sqrt(2) * sigma)).astype(np.float64)   # sigma 0: erf(inf) = 1
+        with np.errstate(divide="ignore"):   # sigma 0: erf(inf) = 1; sigma inf: erf(0) = 0
+            p = torch.special.erf(torch.as_tensor(np.asarray(t / (np.sqrt(2) * sigma)))).numpy()
         out[f"within_{t * 100:g}pct"] = float(np.mean(p)) if len(sigma) else float("nan")
     return out
 

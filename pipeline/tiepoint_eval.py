@@ -129,20 +129,18 @@ def model_to_scene_shift(model_cams_from_world, scene_cams_from_world, where: Pa
 
 def _tracked_points(rec, min_track_length: int) -> list:
     """The model's points3D seen by at least ``min_track_length`` images, by point id: the tie
-    points, in the order ``read_tie_points`` and ``read_tie_point_covariances`` give them."""
+    points, in the order ``read_tie_points`` and ``tie_point_covariances`` give them."""
     return [point for _, point in sorted(rec.points3D.items(), key=lambda item: item[0])
             if point.track.length() >= min_track_length]
 
 
-def read_tie_point_covariances(model_dir: Path, min_track_length: int = MIN_TRACK_LENGTH
-                               ) -> tuple[np.ndarray, float]:
+def tie_point_covariances(rec, min_track_length: int = MIN_TRACK_LENGTH
+                          ) -> tuple[np.ndarray, float]:
     """(covariances (P, 3, 3), sigma_px): each tie point's triangulation covariance
     (``fusion.tiepoints.triangulation_covariances``; the order of ``read_tie_points``) from all
-    its observations in the model, with the image noise ``sigma_px`` that the residuals of
-    every tracked point of the model give (``fusion.tiepoints.pixel_sigma``)."""
-    from pipeline.pycolmap_import import pycolmap
-
-    rec = pycolmap.Reconstruction(str(model_dir))
+    its observations in the model ``rec`` (a ``pycolmap.Reconstruction``), with the image noise
+    ``sigma_px`` that the residuals of every tracked point of the model give
+    (``fusion.tiepoints.pixel_sigma``)."""
     image_ids = sorted(i for i, img in rec.images.items() if img.has_pose)
     slot = {i: k for k, i in enumerate(image_ids)}
     K = np.stack([np.asarray(rec.cameras[rec.images[i].camera_id].calibration_matrix())
@@ -167,13 +165,15 @@ def read_tie_point_covariances(model_dir: Path, min_track_length: int = MIN_TRAC
 
 
 def read_tie_points(scene: Scene, model_dir: Path, image_dir: Path,
-                    min_track_length: int = MIN_TRACK_LENGTH):
+                    min_track_length: int = MIN_TRACK_LENGTH, rec=None):
     """(points_world (P, 3), point_idx (M,), view_idx (M,)): the model's points seen by at
     least ``min_track_length`` images, in scene coordinates, and each (point, view)
-    observation by a view of ``scene`` (views matched by image file)."""
-    from pipeline.pycolmap_import import pycolmap
+    observation by a view of ``scene`` (views matched by image file). ``rec``: the model in
+    ``model_dir`` when already loaded (``pycolmap.Reconstruction``)."""
+    if rec is None:
+        from pipeline.pycolmap_import import pycolmap
 
-    rec = pycolmap.Reconstruction(str(model_dir))
+        rec = pycolmap.Reconstruction(str(model_dir))
     view_of_name = {PurePosixPath(Path(v.image_path).relative_to(image_dir)).as_posix(): k
                     for k, v in enumerate(scene.views)}
     view_of_image = {i: view_of_name[img.name] for i, img in rec.images.items()
@@ -246,7 +246,7 @@ def evaluate_tiepoints(out: str | os.PathLike, min_track_length: int = MIN_TRACK
     "per_view", "cloud"}``:
     ``cloud`` is ``cloud_at_tiepoints`` (tau ``cloud_tau_m``, default one GSD) or None;
     ``tie_point_noise`` holds the model's image noise ``sigma_px``, the median relative depth
-    standard deviation of the scored tie points (``read_tie_point_covariances``), the shares an
+    standard deviation of the scored tie points (``tie_point_covariances``), the shares an
     exact depth map would score (``exact_maps``) and ``precise``: ``overall`` on the (view, tie
     point) pairs whose own relative depth standard deviation is at most ``PRECISE_REL_SIGMA``;
     ``overall`` and
@@ -257,9 +257,13 @@ def evaluate_tiepoints(out: str | os.PathLike, min_track_length: int = MIN_TRACK
     """
     out = Path(out)
     scene_path, scene, store = _run_scene(out)
+    from pipeline.pycolmap_import import pycolmap
+
     model_dir, image_dir = _model_folders(scene, scene_path, out)
-    points, point_idx, view_idx = read_tie_points(scene, model_dir, image_dir, min_track_length)
-    covariances, sigma_px = read_tie_point_covariances(model_dir, min_track_length)
+    rec = pycolmap.Reconstruction(str(model_dir))
+    points, point_idx, view_idx = read_tie_points(scene, model_dir, image_dir, min_track_length,
+                                                  rec)
+    covariances, sigma_px = tie_point_covariances(rec, min_track_length)
     order = np.argsort(view_idx, kind="stable")
     bounds = np.searchsorted(view_idx[order], np.arange(len(scene) + 1))
     names = (*MAPS, PLANE)
@@ -317,11 +321,15 @@ def tiepoint_table(result: dict) -> str:
              f"points, {result['num_observations']} observations, {result['num_views']} views "
              f"scored, {len(result['skipped_views'])} without maps",
              " " * 16 + "".join(f"{h:>11}" for h in heads)]
-    for name, s in result["overall"].items():
+
+    def row(label: str, s: dict) -> str:
         cells = [str(s["num_points"]), _pct(s["share_with_depth"]),
                  *(_pct(s[f"within_{p}pct"]) for p in pcts), _pct(s[f"over_{top}pct"]),
                  f"{s['median_rel_error']:.2e}"]
-        lines.append(f"{labels.get(name, name):16}" + "".join(f"{c:>11}" for c in cells))
+        return label + "".join(f"{c:>11}" for c in cells)
+
+    for name, s in result["overall"].items():
+        lines.append(row(f"{labels.get(name, name):16}", s))
     noise = result.get("tie_point_noise")
     if noise:
         exact = noise["exact_maps"]
@@ -333,10 +341,7 @@ def tiepoint_table(result: dict) -> str:
         limit = f"{100 * noise['precise_rel_sigma']:g}%"
         lines.append(f"precise tie points (own depth sd <= {limit}):")
         for name, s in noise["precise"].items():
-            cells = [str(s["num_points"]), _pct(s["share_with_depth"]),
-                     *(_pct(s[f"within_{p}pct"]) for p in pcts), _pct(s[f"over_{top}pct"]),
-                     f"{s['median_rel_error']:.2e}"]
-            lines.append(f"  {labels.get(name, name):14}" + "".join(f"{c:>11}" for c in cells))
+            lines.append(row(f"  {labels.get(name, name):14}", s))
     cloud = result.get("cloud")
     if cloud:
         lines.append(f"fused cloud near tie points (tau {cloud['tau']:.3g}, {cloud['tau_source']}):"
