@@ -4,7 +4,7 @@ check and seconds per stage. The photos are read from a folder given on the comm
 the CC0 survey OpenDroneMap-ja/odm_data_caliterra); nothing of it is committed.
 
     python bench/real_survey.py PHOTOS --out /tmp/real --photos 40 [--start 0] [--sfm-size 1600]
-        [--camera-model SIMPLE_RADIAL]
+        [--camera-model SIMPLE_RADIAL] [--refine-camera-model OPENCV|none]
         [--run-size 768] [--estimator network] [--set KEY=VALUE ...] [--skip-run]
 
 ``--set`` settings go to ``d2hc run`` (e.g. ``model.passes=coarse_to_fine``); each combination of
@@ -47,6 +47,8 @@ def main() -> int:
     parser.add_argument("--sfm-size", type=int, default=1600)
     parser.add_argument("--camera-model", default=SfmOptions.camera_model,
                         help="d2hc sfm's lens model (a workspace made with another one is redone)")
+    parser.add_argument("--refine-camera-model", default=SfmOptions.refine_camera_model,
+                        help="lens model refined after mapping (none: the mapped one)")
     parser.add_argument("--run-size", default="768")
     parser.add_argument("--estimator", default="network", choices=("network", "planesweep"))
     parser.add_argument("--start", type=int, default=0, help="first photo of the block (by name)")
@@ -57,9 +59,11 @@ def main() -> int:
 
     print(f"cpu flags: {cpu_flags()}")
     folder = block(args.photos, args.count, args.out / "photos", args.start)
+    refine = None if args.refine_camera_model.lower() == "none" else args.refine_camera_model
     started = time.perf_counter()
     result = run_sfm(folder, args.out / "ws", SfmOptions(max_size_px=args.sfm_size,
-                                                         camera_model=args.camera_model))
+                                                         camera_model=args.camera_model,
+                                                         refine_camera_model=refine))
     sfm_s = time.perf_counter() - started
     r = (result.georeference or {}).get("gps_residuals", {})
     print(f"sfm: {len(result.registered)}/{result.photos} registered "
@@ -67,6 +71,9 @@ def main() -> int:
           f"reprojection {result.mean_reprojection_error_px:.2f} px, track "
           f"{result.mean_track_length:.1f}, {result.matcher}; {sfm_s:.0f} s "
           f"({', '.join(f'{k} {v:.0f} s' for k, v in result.seconds.items())})")
+    if result.lens_refinement:
+        print(f"lens: {'kept' if result.lens_refinement['kept'] else 'not kept'}, "
+              f"{result.lens_refinement['reason']}")
     if r:
         print(f"gps: {result.georeference['crs']}, horizontal RMS {r['rms_horizontal_m']:.2f} m, "
               f"vertical RMS {r['rms_vertical_m']:.2f} m, CE90 {r['ce90_m']:.2f} m, LE90 "

@@ -23,6 +23,10 @@ def format_result(result) -> str:
     for cam in result.cameras:
         lines.append(f"  camera {cam['camera_id']}: {cam['model']} {cam['width']}x{cam['height']}"
                      f", {cam['photos']} photos")
+    lens = result.lens_refinement
+    if lens is not None:
+        lines.append(f"  lens refinement {'kept' if lens['kept'] else 'not kept'}: "
+                     f"{lens['reason']}")
     georef = result.georeference
     if georef is None:
         lines.append("  no georeference: the model is in its own frame (products in a local "
@@ -83,7 +87,11 @@ def run(args: argparse.Namespace) -> int:
 
     parallel, cluster = cluster_from_args(args)
     options = SfmOptions(max_size_px=args.max_size, matcher=args.matcher, mapper=args.mapper,
-                         camera_model=args.camera_model, gps_accuracy_m=args.gps_accuracy,
+                         camera_model=args.camera_model,
+                         refine_camera_model=(None if args.refine_camera_model.lower() == "none"
+                                              else args.refine_camera_model),
+                         refine_principal_point=not args.no_refine_principal_point,
+                         gps_accuracy_m=args.gps_accuracy,
                          exhaustive_max_photos=args.exhaustive_max, parallel=parallel)
     result = run_sfm(args.photos, args.workspace, options,
                      progress=not args.no_progress and sys.stderr.isatty(), cluster=cluster,
@@ -108,7 +116,14 @@ def register(subparsers) -> None:
                         metavar="N", help="largest set matched exhaustively by auto (60)")
     parser.add_argument("--mapper", default="incremental", choices=("incremental", "global"))
     parser.add_argument("--camera-model", default="SIMPLE_RADIAL", metavar="MODEL",
-                        help="COLMAP lens model of every camera (default SIMPLE_RADIAL)")
+                        help="COLMAP lens model every camera is mapped with (default "
+                             "SIMPLE_RADIAL)")
+    parser.add_argument("--refine-camera-model", default="OPENCV", metavar="MODEL",
+                        help="after mapping, widen every camera to this lens model and refine it "
+                             "in a final bundle adjustment, kept when plausible (default OPENCV; "
+                             "none: keep the mapped lens)")
+    parser.add_argument("--no-refine-principal-point", action="store_true",
+                        help="the final adjustment keeps the principal point at the centre")
     parser.add_argument("--gps-accuracy", type=float, default=10.0, metavar="M",
                         help="GPS accuracy in metres: the alignment's RANSAC threshold (10)")
     parser.add_argument("--parallel", default="auto", choices=("auto", "local", "dask"),

@@ -450,6 +450,10 @@ def sfm_section(run: RunFolder, images: Images) -> Markup:
             ("mean reprojection error (px)", summary.get("mean_reprojection_error_px")),
             ("mean track length", summary.get("mean_track_length")),
             ("matching", summary.get("matcher"))]
+    lens = summary.get("lens_refinement")
+    if lens:
+        rows.append(("lens refinement", ("kept: " if lens["kept"] else "not kept: ")
+                     + lens["reason"]))
     georef = summary.get("georeference")
     if georef:
         r = georef["gps_residuals"]

@@ -5,6 +5,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
+PERSPECTIVE_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV",
+                      "FULL_OPENCV")
+"""COLMAP lens models whose terms share meanings (a pinhole, then radial and tangential
+terms): only these are widened into one another (``pipeline.sfm.lens``)."""
+
 
 @dataclass(frozen=True)
 class SfmOptions:
@@ -21,7 +26,13 @@ class SfmOptions:
     mapper: Literal["incremental", "global"] = "incremental"
     """COLMAP's incremental mapper, or GLOMAP's global one."""
     camera_model: str = "SIMPLE_RADIAL"
-    """The lens model of every camera (undistorted by ``d2hc run``)."""
+    """The lens model every camera is mapped with (undistorted by ``d2hc run``)."""
+    refine_camera_model: str | None = "OPENCV"
+    """After mapping, every camera is widened to this lens model and refined in a final bundle
+    adjustment, kept when plausible (``pipeline.sfm.lens``: on caliterra's compact camera the
+    tie points' within 0.25% rises with it); None: the mapped lens stays."""
+    refine_principal_point: bool = True
+    """The final adjustment also refines the principal point (a decentred lens)."""
     max_num_features: int = 8192
     """SIFT features per photo at most."""
     gps_accuracy_m: float = 10.0
@@ -54,6 +65,11 @@ class SfmOptions:
                              f"{self.matcher!r}")
         if self.mapper not in ("incremental", "global"):
             raise ValueError(f"sfm mapper must be incremental or global, got {self.mapper!r}")
+        if self.refine_camera_model is not None and \
+                self.refine_camera_model not in PERSPECTIVE_MODELS:
+            raise ValueError(f"sfm refine_camera_model must be one of "
+                             f"{', '.join(PERSPECTIVE_MODELS)} or none, got "
+                             f"{self.refine_camera_model!r}")
         if not self.gps_accuracy_m > 0:
             raise ValueError(f"sfm gps_accuracy_m must be > 0, got {self.gps_accuracy_m}")
         if self.parallel not in ("auto", "local", "dask"):

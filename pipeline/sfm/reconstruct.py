@@ -8,7 +8,9 @@ Steps, each skipped on a rerun when its output is complete (``workspace`` names 
    without GPS);
 4. mapping: incremental (or global) mapping; the largest model is kept and every photo left out
    is named with the reason;
-5. georeference: from the photos' GPS in their UTM zone, less a whole-kilometre offset: the
+5. lens: the kept model's cameras widened to a fuller lens model (OPENCV) and refined with the
+   principal point in a final bundle adjustment, kept when plausible (``pipeline.sfm.lens``);
+6. georeference: from the photos' GPS in their UTM zone, less a whole-kilometre offset: the
    model's up (the normal of the plane a level flight keeps most camera centres in,
    ``pipeline.georef.flight_plane_up``; else minus the mean viewing direction, which an
    airframe's pitch tilts by a few degrees) turned to +Z, then scale, heading and shift
@@ -41,6 +43,7 @@ from pipeline.georef import (fit_ground_similarity, flight_plane_up, kilometre_o
                              lonlat_to_crs, position_residuals, utm_crs)
 from pipeline.io.atomic import atomic_folder, write_text_atomic
 from pipeline.pycolmap_import import pycolmap
+from pipeline.sfm.lens import refine_lens
 from pipeline.sfm.options import SfmOptions
 from pipeline.sfm.parallel import BATCHES_DIR
 from pipeline.sfm.photos import PhotoFolder, scan_photos
@@ -70,6 +73,8 @@ class SfmResult:
     mean_track_length: float
     matcher: str
     georeference: dict | None
+    lens_refinement: dict | None = None
+    """``pipeline.sfm.lens.LensRefinement`` as a dict; None when not asked for."""
     seconds: dict[str, float] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
     reused: bool = False
@@ -235,7 +240,7 @@ def run_sfm(photo_dir: str | os.PathLike, workspace: str | os.PathLike,
     _start_afresh_if_settings_changed(workspace, options)
     matcher = choose_matcher(photos, options)
     seconds: dict[str, float] = {}
-    bar = tqdm(total=5, desc="sfm", unit="step", disable=not progress)
+    bar = tqdm(total=6, desc="sfm", unit="step", disable=not progress)
     if open_client is None and options.parallel == "dask":
         raise ValueError("sfm parallel dask: run_sfm needs open_client (e.g. "
                          "pipeline.commands.sfm.open_sfm_client)")
@@ -265,7 +270,16 @@ def run_sfm(photo_dir: str | os.PathLike, workspace: str | os.PathLike,
         raise ValueError(f"{photo_dir}: SfM registered no photos ({len(photos.photos)} photos, "
                          f"{matcher} matching); expected overlapping photos of one scene")
     kept = max(models, key=lambda k: models[k].num_reg_images())
-    rec = models[kept]
+    rec, lens = models[kept], None
+    if options.refine_camera_model is not None:
+        started = time.perf_counter()
+        log.info("sfm: lens refinement (%s%s)", options.refine_camera_model,
+                 " and the principal point" if options.refine_principal_point else "")
+        rec, refinement = refine_lens(rec, options.refine_camera_model,
+                                      options.refine_principal_point, options.num_threads)
+        lens = asdict(refinement)
+        seconds["lens"] = round(time.perf_counter() - started, 2)
+    bar.update(1)
     started = time.perf_counter()
     georef, more = georeference(rec, photos, options)
     seconds["georeference"] = round(time.perf_counter() - started, 3)
@@ -282,7 +296,7 @@ def run_sfm(photo_dir: str | os.PathLike, workspace: str | os.PathLike,
         points=int(rec.num_points3D()),
         mean_reprojection_error_px=float(rec.compute_mean_reprojection_error()),
         mean_track_length=float(rec.compute_mean_track_length()), matcher=matcher,
-        georeference=georef, seconds=seconds, warnings=warnings + more)
+        georeference=georef, lens_refinement=lens, seconds=seconds, warnings=warnings + more)
     summary = {**asdict(result), "options": asdict(options),
                "photo_names": [p.name for p in photos.photos]}
     write_text_atomic(workspace / SUMMARY_FILE, json.dumps(summary, indent=1))

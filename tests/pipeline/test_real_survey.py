@@ -42,6 +42,13 @@ def test_every_photo_registers_in_the_photos_utm_zone(survey):
     workspace, result, _ = survey
     assert len(result.registered) == 12 and not result.left_out
     assert result.mean_reprojection_error_px < 1.0
+    # the lens refined after mapping: the same decentred lens as on 40 photos at 1600 px
+    # (principal point +8 / +6 px of 480 from the centre, p2 0.006)
+    lens = result.lens_refinement
+    assert lens["kept"] and result.cameras[0]["model"] == "OPENCV"
+    assert lens["reprojection_px"][1] < lens["reprojection_px"][0]
+    fx, fy, cx, cy, k1, k2, p1, p2 = result.cameras[0]["params"]
+    assert 244 < cx < 252 and 182 < cy < 190 and 0.003 < p2 < 0.009
     georef = read_georeference(workspace)
     assert georef.crs == "EPSG:32614" and georef.offset.tolist() == [587000.0, 3338000.0, 0.0]
     r = result.georeference["gps_residuals"]
@@ -83,14 +90,15 @@ def test_the_depth_maps_reproduce_the_tie_points(survey, capsys):
     assert main(["eval", "--tiepoints", str(out)]) == 0
     result = json.loads(capsys.readouterr().out)["tiepoints"]
     overall = result["overall"]
-    # the plane sweep at 160x120 with 24 depths (about 1 % of depth per step here): measured
-    # 0.16 within 0.25 %, 0.60 within 1 %, every tie point with a depth
+    # the plane sweep at 160x120 with 24 depths (about 1 % of depth per step here), on the lens
+    # refined after mapping (OPENCV with the principal point): measured 0.28 within 0.25 %,
+    # 0.89 within 1 % (0.26 / 0.85 on the mapped SIMPLE_RADIAL lens), every tie point with a
+    # depth
     depth = overall["depth"]
-    print(overall)
     assert depth["share_with_depth"] > 0.99
-    assert depth["within_1pct"] > 0.5 and depth["within_0.25pct"] > 0.12
-    # the tie points' own error, from SfM's residuals at 480 px (measured: 0.25 px, a median
-    # depth sd of 0.16 %): what an exact depth map would score (0.82 within 0.25 %), above the
+    assert depth["within_1pct"] > 0.8 and depth["within_0.25pct"] > 0.2
+    # the tie points' own error, from SfM's residuals at 480 px (measured: 0.23 px, a median
+    # depth sd of 0.14 %): what an exact depth map would score (0.86 within 0.25 %), above the
     # plane sweep's shares
     noise = result["tie_point_noise"]
     assert 0.05 < noise["sigma_px"] < 1.0
