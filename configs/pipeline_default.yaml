@@ -252,8 +252,16 @@ cluster:
   fuse_tiles_per_task: 4
   # Dask retries of a task that raised (per-view errors are recorded, not raised).
   task_retries: 1
-  # When resuming, read back the chunks of views marked done and redo damaged ones.
+  # When resuming, check the chunks of views marked done and redo damaged ones.
   verify_on_resume: true
+  # What that check reads back: recent (one listing finds every done view's chunks, which
+  # must be non-empty; only views marked done within verify_recent_s of the run's last
+  # marker, the only ones a machine crash can leave unwritten, are read and checksummed) or
+  # all (every done view is read back: after a disk fault).
+  verify_read_back: recent
+  # The window of recent, seconds before the run's last done marker (Linux writes dirty
+  # pages back within 30 s; network file systems may hold them longer).
+  verify_recent_s: 600.0
   # Memory (MB) a dsm or ortho mosaic task works in: the DSM, hillshade, orthophoto and
   # coverage are written window by window within it, however large the raster (plus one
   # decoded tile block; bench/mosaic_memory.py measures it).

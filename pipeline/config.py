@@ -387,7 +387,15 @@ class ClusterSection:
     task_retries: int = 1
     """Dask retries of a task that raised (per-view errors are recorded, not raised)."""
     verify_on_resume: bool = True
-    """When resuming, read back the chunks of views marked done and redo damaged ones."""
+    """When resuming, check the chunks of views marked done and redo damaged ones."""
+    verify_read_back: Literal["recent", "all"] = "recent"
+    """What a resume's check reads back: recent (every done view's chunks are found in one
+    listing and must be non-empty; only the views marked done within ``verify_recent_s`` of
+    the run's last marker, the only ones a machine crash can have left unwritten, are read
+    and checksummed) or all (every done view is read back: after a disk fault)."""
+    verify_recent_s: float = 600.0
+    """The window of ``verify_read_back: recent``, seconds before the run's last done marker
+    (Linux writes dirty pages back within 30 s; network file systems may hold them longer)."""
     mosaic_memory_mb: int = 512
     """Memory (MB) a dsm or ortho mosaic task works in: it writes the rasters window by window
     within it, however large they are (plus one decoded tile block)."""
@@ -400,6 +408,11 @@ class ClusterSection:
                      "fuse_tiles_per_task"):
             if getattr(self, name) < 1:
                 raise ValueError(f"cluster.{name} must be >= 1, got {getattr(self, name)}")
+        if self.verify_read_back not in ("recent", "all"):
+            raise ValueError(f"cluster.verify_read_back must be recent or all, got "
+                             f"{self.verify_read_back!r}")
+        if not self.verify_recent_s >= 0:
+            raise ValueError(f"cluster.verify_recent_s must be >= 0, got {self.verify_recent_s}")
         if self.mosaic_memory_mb < 16:
             raise ValueError(f"cluster.mosaic_memory_mb must be >= 16, got {self.mosaic_memory_mb}")
         if (self.adapt_min is None) != (self.adapt_max is None):

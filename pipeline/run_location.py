@@ -160,6 +160,37 @@ class RunLocation:
             return []
         return [e["name"].rstrip("/").rsplit("/", 1)[-1] for e in found if e["type"] == "file"]
 
+    def list_files(self, folder: str) -> dict[str, tuple[int, float | None]]:
+        """Every file under ``folder``, at any depth: {path relative to ``folder``: (size in
+        bytes, modification time in Unix seconds, or None where the store gives none)}; empty
+        when there is no such folder. One recursive listing (object storage: a paged listing of
+        the prefix, 1,000 objects a request on S3), no file is opened."""
+        if self.is_local:
+            root = self.local_path(folder)
+            found: dict[str, tuple[int, float | None]] = {}
+            stack = [(root, "")]
+            while stack:
+                path, rel = stack.pop()
+                try:
+                    with os.scandir(path) as entries:
+                        for e in entries:
+                            if e.is_dir(follow_symlinks=False):
+                                stack.append((Path(e.path), f"{rel}{e.name}/"))
+                            elif e.is_file(follow_symlinks=False):
+                                st = e.stat(follow_symlinks=False)
+                                found[rel + e.name] = (st.st_size, st.st_mtime)
+                except (FileNotFoundError, NotADirectoryError):
+                    continue
+            return found
+        prefix = self._key(folder).rstrip("/") + "/"
+        try:
+            entries = self.fs.find(prefix, detail=True, refresh=True)
+        except FileNotFoundError:
+            return {}
+        return {name[len(prefix):]: (int(e.get("size") or 0), _mtime(e))
+                for name, e in entries.items()
+                if e.get("type", "file") == "file" and name.startswith(prefix)}
+
     @contextlib.contextmanager
     def reading(self, name: str) -> Iterator[Path]:
         """A local path holding ``name``'s contents, for readers that open files themselves:
@@ -267,6 +298,22 @@ class RunLocation:
                                    f"({type(exc).__name__}: {_first_line(exc)}); expected "
                                    "credentials (AWS_ACCESS_KEY_ID, AWS_SECRET_ACCESS_KEY) "
                                    "and an endpoint (AWS_ENDPOINT_URL) that reach it") from None
+
+
+def _mtime(entry: dict) -> float | None:
+    """An fsspec listing entry's modification time in Unix seconds (s3fs: ``LastModified``, a
+    datetime; other stores: ``mtime`` or ``last_modified``), or None."""
+    for field in ("LastModified", "mtime", "last_modified", "updated"):
+        value = entry.get(field)
+        if value is None:
+            continue
+        if hasattr(value, "timestamp"):
+            return float(value.timestamp())
+        try:
+            return float(value)
+        except (TypeError, ValueError):
+            continue
+    return None
 
 
 def _first_line(exc: BaseException) -> str:

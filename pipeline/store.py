@@ -452,6 +452,30 @@ class RunStore:
         """Keys of ``stage`` marked done, sorted (ints for view stages)."""
         return self._listed("done", stage)
 
+    def done_times(self, stage: str) -> dict:
+        """{key: its done marker's modification time (Unix seconds; None where the store gives
+        none)} for the keys of ``stage`` marked done: one listing, no marker read."""
+        listed = self.location.list_files(f"done/{self._stage(stage).name}")
+        return {self._parse_key(stage, name[:-5]): mtime for name, (_, mtime) in listed.items()
+                if name.endswith(".json") and "/" not in name and not name.startswith(".")}
+
+    def last_marked(self) -> float | None:
+        """The newest done marker's time over every stage (Unix seconds; None: no marker with a
+        time): when the run last finished a key, so at most an interruption's time."""
+        times = [t for stage in self.registry.names for t in self.done_times(stage).values()
+                 if t is not None]
+        return max(times, default=None)
+
+    def chunk_sizes(self, name: str, views) -> np.ndarray:
+        """(len(views),) int64: the size in bytes of array ``name``'s chunk of each of
+        ``views``, -1 where there is none; one listing of the array, no chunk read."""
+        listed = self.location.list_files(f"{ZARR_NAME}/{name}")
+        array = self._array(name)
+        rest = (0,) * (array.ndim - 1)
+        encode = array.metadata.encode_chunk_key
+        return np.array([listed.get(encode((int(v),) + rest), (-1, None))[0] for v in views],
+                        dtype=np.int64)
+
     def done_mask(self, stage: str) -> np.ndarray:
         """(V,) bool: which views a view stage has marked done."""
         if self._stage(stage).keyed_by != "view":

@@ -1,6 +1,22 @@
-"""The ``verify`` of the stages keyed by view: on a resume, read back the chunks of the views
-a stage has done; a view with a missing or damaged chunk loses its done marker (reported as
+"""The ``verify`` of the stages keyed by view: on a resume, check the chunks of the views a
+stage has done; a view with a missing or damaged chunk loses its done marker (reported as
 failed), so the plan that follows redoes it.
+
+Two checks (``cluster.verify_read_back``):
+
+- every done view, by listing (``check_by_listing``): one listing of the stage's markers and
+  one of each of its arrays; a view whose chunk is missing or empty is forgotten at once.
+- read back and checksummed (crc32c), in tasks: under ``recent`` only the views marked done
+  within ``cluster.verify_recent_s`` of the run's last marker (any stage's), under ``all``
+  every one.
+
+Why ``recent`` suffices against interruptions: chunks and markers are renamed (or uploaded)
+into place whole, and a marker only after its chunks, so a killed process or worker leaves
+no marker over a partial chunk. What a machine crash (power, kernel) can lose is what the
+operating system had not yet written back: files renamed in the last seconds before it
+(Linux writes dirty pages back within 30 s), left empty or partly written. Those lie within
+the window before the last marker, since nothing marked was written after it. A chunk
+damaged later (a bad disk, a stray edit) is only caught by ``all``.
 
 A task reads each of the stage's arrays for all its views at once (``RunStore.read_views``:
 one round trip to zarr's I/O loop per array, not one per view and array) and only when that
@@ -9,11 +25,16 @@ read fails looks at its views one by one.
 
 from __future__ import annotations
 
+import logging
 import time
+
+import numpy as np
 
 from pipeline.stages.records import PlanContext, RunContext, Task, TaskReport, batches, task_key
 from pipeline.stages.worker import task_report
 from pipeline.store import CorruptChunkError
+
+log = logging.getLogger("d2hc.run")
 
 MAX_VIEWS_PER_TASK = 256
 """At most this many views read back per verify task (one zarr read per array of the stage;
@@ -49,9 +70,44 @@ def verify_task(ctx: RunContext, stage: str, views: tuple[int, ...], *after) -> 
                        computed=ok, failed=damaged)
 
 
+def check_by_listing(store, stage: str, read_back: str = "recent",
+                     recent_s: float = 600.0) -> tuple[list[int], list[int]]:
+    """(views to read back, views lost) of the views ``stage`` has marked done, from listings
+    only (the module docstring says why). Lost views (a chunk missing or empty) are forgotten
+    here; the others are read back when ``read_back`` is all, or when their marker is within
+    ``recent_s`` of the run's newest one (``RunStore.last_marked``), or has no time."""
+    times = store.done_times(stage)
+    views = sorted(times)
+    if not views:
+        return [], []
+    ok = np.ones(len(views), dtype=bool)
+    for spec in (a for a in store.registry.arrays if a.stage == stage):
+        ok &= store.chunk_sizes(spec.name, views) > 0
+    lost = [v for v, good in zip(views, ok) if not good]
+    for v in lost:
+        store.forget(stage, v)
+    kept = [v for v, good in zip(views, ok) if good]
+    if read_back == "all":
+        return kept, lost
+    last = store.last_marked()
+    since = None if last is None else last - recent_s
+    recent = [v for v in kept if since is None or times[v] is None or times[v] >= since]
+    return recent, lost
+
+
 def verify_views(run: PlanContext, stage: str) -> list[Task]:
-    """Tasks reading back the chunks of the views ``stage`` has done (``views_per_task``)."""
+    """On a resume, ``check_by_listing`` (views lost are forgotten and logged), then tasks
+    reading back the chunks of the views it names (``views_per_task`` a task)."""
+    cluster = run.ctx.config.cluster
+    views, lost = check_by_listing(run.store, stage, cluster.verify_read_back,
+                                   cluster.verify_recent_s)
+    if lost:
+        log.warning("%s: %d views marked done have a missing or empty chunk and are redone: %s",
+                    stage, len(lost), lost[:20])
+    log.info("%s: %d views read back (%s)", stage, len(views),
+             "all" if cluster.verify_read_back == "all" else
+             f"marked done within {cluster.verify_recent_s:g} s of the last one")
     _, height, width = run.store.shape
     return [Task(task_key(f"verify_{stage}", b[0], run.token), f"verify_{stage}", b,
                  verify_task, (run.ctx, stage, b))
-            for b in batches(run.store.done_keys(stage), views_per_task(height, width))]
+            for b in batches(views, views_per_task(height, width))]

@@ -17,7 +17,7 @@ import pytest
 from pipeline.cli import main
 from pipeline.run_status import run_status
 from pipeline.runner import run_pipeline
-from pipeline.store import IncompatibleStoreError
+from pipeline.store import IncompatibleStoreError, RunStore
 from pipeline.stages.registry import REGISTRY
 from run_helpers import run_args, run_config, store_arrays
 
@@ -118,3 +118,54 @@ def test_restart_from_filter_redoes_filter_and_later_only(run_scene, finished_co
     # running again with the new config resumes without complaint and does nothing
     again = run_pipeline(run_scene[0], finished_copy, config)
     assert again.complete and sum(s.computed for s in again.stages) == 0
+
+
+def _age(out, seconds: float) -> None:
+    """Every file of the run folder made ``seconds`` older (as a run left an hour ago)."""
+    for path in out.rglob("*"):
+        if path.is_file():
+            st = path.stat()
+            os.utime(path, (st.st_atime - seconds, st.st_mtime - seconds))
+
+
+def _flip_a_byte(path) -> None:
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+
+
+def test_a_resume_lists_every_done_view_and_reads_back_only_the_recent_ones(run_scene,
+                                                                           reference_run,
+                                                                           finished_copy):
+    out = finished_copy
+    store = RunStore.open(out, REGISTRY)
+    _age(out, 3600)
+    # view 7 was the last inferred before a machine crash; views 1 and 3 lost a chunk
+    # afterwards (deleted, and emptied as a crash leaves a file it had not written back)
+    for path in (out / "done/infer/000007.json", store._chunk_path("depth", 7)):
+        os.utime(path)
+    _flip_a_byte(store._chunk_path("depth", 7))
+    store._chunk_path("depth", 1).unlink()
+    store._chunk_path("prob", 3).write_bytes(b"")
+    config = run_config("cluster.scheduler_address=synchronous")
+    summary = run_pipeline(run_scene[0], out, config)
+    assert summary.complete
+    verified = [r for r in summary.reports if r.stage == "verify_infer"]
+    assert [r.failed for r in verified] == [(7,)] and all(not r.computed for r in verified)
+    assert not [r for r in summary.reports if r.stage == "verify_filter"]   # all an hour old
+    redone = sorted(v for r in summary.reports if r.stage == "infer" for v in r.computed)
+    assert redone == [1, 3, 7]
+    assert (out / "merged.ply").read_bytes() == (reference_run[0] / "merged.ply").read_bytes()
+
+    # a chunk damaged in place an hour after it was written (a bad disk) is seen only by
+    # reading every view back: verify_read_back all
+    _age(out, 3600)
+    _flip_a_byte(store._chunk_path("depth", 5))
+    again = run_pipeline(run_scene[0], out, config)
+    assert again.complete and sum(s.computed for s in again.stages) == 0
+    full = run_pipeline(run_scene[0], out, run_config("cluster.scheduler_address=synchronous",
+                                                      "cluster.verify_read_back=all"))
+    assert full.complete
+    assert sorted(v for r in full.reports if r.stage == "verify_infer" for v in r.failed) == [5]
+    assert [v for r in full.reports if r.stage == "infer" for v in r.computed] == [5]
+    np.testing.assert_array_equal(store.read("depth", 5), store_arrays(reference_run[0])["depth"][5])
