@@ -8,8 +8,12 @@ filter chunks and done markers, as if computed):
 * prepare: ``prepare_run`` (read the scene, fingerprint it, open the store);
 * plan: the infer + filter plan of a fresh store (every view to do) and of a half-done one;
 * tile plan: ``make_tile_plan`` (reads every filtered view's bounds, counts and depth);
-* verify: a resume's read-back of every done view's chunks (``infer`` + ``filter`` ``verify``
-  tasks, run here one after another: divide by the task slots for a cluster);
+* verify, all: a resume's read-back of every done view's chunks (``infer`` + ``filter``
+  ``verify`` with ``cluster.verify_read_back: all``: the listing, then the tasks, run here one
+  after another: divide the tasks' part by the task slots for a cluster);
+* verify, recent (the default): the same resume of a run whose markers are an hour old but for
+  the last ``RECENT_SHARE`` of its views (a crash's latest work): one listing of every done
+  view's chunks, then only those views read back;
 * before: the tile plan's reads and the read-back done a view and an array at a time (as
   before ``RunStore.read_views``), timed on ``SAMPLE`` views and scaled to all;
 * submit: the fresh store's infer + filter tasks, their work replaced by a no-op, submitted to
@@ -51,6 +55,9 @@ from pipeline.stages.tile import make_tile_plan  # noqa: E402
 
 SAMPLE = 500
 """Views the per-view ("before") reads are timed on; scaled to all views."""
+RECENT_SHARE = 0.02
+"""Share of the views marked within ``cluster.verify_recent_s`` of the last marker in the
+"recent" verify: a 10,000-view run at 1 view/s (fast tasks) marks 120 in the default 120 s."""
 
 
 def fill_store(store, scene) -> None:
@@ -67,9 +74,20 @@ def fill_store(store, scene) -> None:
         store._array(name)[:] = value      # one write per array (a bench shortcut)
     for stage in ("infer", "filter"):   # the markers mark_done writes, less its atomic rename
         store.mark_done(stage, 0, {"median_depth": HEIGHT_M})
-        text = store._marker("done", stage, 0).read_text()
+        marker = lambda v: store.location.local_path(store._marker("done", stage, v))  # noqa: E731
+        text = marker(0).read_text()
         for v in range(1, num_views):
-            store._marker("done", stage, v).write_text(text.replace('"key": 0', f'"key": {v}'))
+            marker(v).write_text(text.replace('"key": 0', f'"key": {v}'))
+
+
+def age_markers(out: Path, views: int) -> None:
+    """Every done marker an hour old, but for those of the last ``RECENT_SHARE`` of the views."""
+    now = time.time()
+    last = views - max(1, int(RECENT_SHARE * views))
+    for stage in ("infer", "filter"):
+        for path in (out / "done" / stage).iterdir():
+            old = now if int(path.stem) >= last else now - 3600
+            os.utime(path, (old, old))
 
 
 def noop(*args):
@@ -109,10 +127,19 @@ def measure(views: int, work: Path, workers: int) -> dict:
     for v in range(0, views, 2):
         prepared.store.mark_done("filter", v, {"median_depth": HEIGHT_M})
     row["tile_plan_s"], _, _ = clocked(lambda: make_tile_plan(prepared.ctx, prepared.store))
-    run = PlanContext(prepared.store, prepared.scene, prepared.ctx, token=run_token())
-    verify = infer_stage.verify(run) + filter_stage.verify(run)
-    row["verify_wall_s"], row["verify_cpu_s"], outcomes = clocked(lambda: run_in_process(verify))
-    assert all(o.error is None and not o.report.failed for o in outcomes)
+    for mode in ("all", "recent"):
+        if mode == "recent":
+            age_markers(out, views)
+        cluster_section = dataclasses.replace(config.cluster, verify_read_back=mode)
+        ctx = dataclasses.replace(prepared.ctx, config=dataclasses.replace(
+            prepared.ctx.config, cluster=cluster_section))
+        run = PlanContext(prepared.store, prepared.scene, ctx, token=run_token())
+        listing, _, verify = clocked(lambda: infer_stage.verify(run) + filter_stage.verify(run))
+        wall, cpu, outcomes = clocked(lambda: run_in_process(verify))
+        assert all(o.error is None and not o.report.failed for o in outcomes)
+        row[f"verify_{mode}_list_s"], row[f"verify_{mode}_read_s"] = listing, wall
+        row[f"verify_{mode}_cpu_s"] = cpu
+        row[f"verify_{mode}_views"] = sum(len(o.report.computed) for o in outcomes)
     # before: a read per view and array, on the first SAMPLE views, scaled to all of them
     sample = list(range(min(SAMPLE, views)))
     store = prepared.store
@@ -159,14 +186,20 @@ def main() -> None:
         rows.append(measure(views, args.work, args.workers))
         print(rows[-1], flush=True)
     print("| views | tasks | prepare s | plan (fresh) s | plan (half done) s | tile plan s "
-          "(per-view reads) | verify s, CPU s (per-view reads) | submit s "
+          "(per-view reads) | verify all: list + read s, CPU s (per-view reads) | verify "
+          "recent: list + read s (views read) | recent / all | submit s "
           "| scheduler RSS MiB | driver RSS MiB |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
+        every = r["verify_all_list_s"] + r["verify_all_read_s"]
+        recent = r["verify_recent_list_s"] + r["verify_recent_read_s"]
         print(f"| {r['views']} | {r['tasks']} | {r['prepare_s']:.2f} | {r['plan_fresh_s']:.2f} | "
               f"{r['plan_half_s']:.2f} | {r['tile_plan_s']:.2f} ({r['per_view_bounds_s']:.1f}) | "
-              f"{r['verify_wall_s']:.1f}, {r['verify_cpu_s']:.1f} ({r['per_view_verify_s']:.1f}, "
-              f"{r['per_view_verify_cpu_s']:.1f}) | {r['submit_s']:.2f} | "
+              f"{r['verify_all_list_s']:.1f} + {r['verify_all_read_s']:.1f}, "
+              f"{r['verify_all_cpu_s']:.1f} ({r['per_view_verify_s']:.1f}, "
+              f"{r['per_view_verify_cpu_s']:.1f}) | {r['verify_recent_list_s']:.2f} + "
+              f"{r['verify_recent_read_s']:.2f} ({r['verify_recent_views']}) | "
+              f"{recent / every:.3f} | {r['submit_s']:.2f} | "
               f"{r['scheduler_rss_mb']:.0f} | {r['driver_rss_mb']:.0f} |")
     if not args.keep:
         shutil.rmtree(args.work, ignore_errors=True)

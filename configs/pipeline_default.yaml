@@ -261,7 +261,7 @@ cluster:
   verify_read_back: recent
   # The window of recent, seconds before the run's last done marker (Linux writes dirty
   # pages back within 30 s; network file systems may hold them longer).
-  verify_recent_s: 600.0
+  verify_recent_s: 120.0
   # Memory (MB) a dsm or ortho mosaic task works in: the DSM, hillshade, orthophoto and
   # coverage are written window by window within it, however large the raster (plus one
   # decoded tile block; bench/mosaic_memory.py measures it).

@@ -393,7 +393,7 @@ class ClusterSection:
     listing and must be non-empty; only the views marked done within ``verify_recent_s`` of
     the run's last marker, the only ones a machine crash can have left unwritten, are read
     and checksummed) or all (every done view is read back: after a disk fault)."""
-    verify_recent_s: float = 600.0
+    verify_recent_s: float = 120.0
     """The window of ``verify_read_back: recent``, seconds before the run's last done marker
     (Linux writes dirty pages back within 30 s; network file systems may hold them longer)."""
     mosaic_memory_mb: int = 512

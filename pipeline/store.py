@@ -130,6 +130,13 @@ def _check_fingerprints(fingerprints: dict, registry: Registry) -> dict[str, str
     return {n: str(fingerprints[n]) for n in names}
 
 
+def _file_size(path: Path) -> int:
+    try:
+        return os.stat(path).st_size
+    except (FileNotFoundError, NotADirectoryError):
+        return -1
+
+
 class RunStore:
     """Handle on a run folder; cheap to create, pickles as its path and stage registry.
 
@@ -468,13 +475,16 @@ class RunStore:
 
     def chunk_sizes(self, name: str, views) -> np.ndarray:
         """(len(views),) int64: the size in bytes of array ``name``'s chunk of each of
-        ``views``, -1 where there is none; one listing of the array, no chunk read."""
-        listed = self.location.list_files(f"{ZARR_NAME}/{name}")
+        ``views``, -1 where there is none; no chunk is read (a local folder: one ``stat`` per
+        chunk, cheaper than walking its nested chunk folders; object storage: one listing)."""
         array = self._array(name)
         rest = (0,) * (array.ndim - 1)
-        encode = array.metadata.encode_chunk_key
-        return np.array([listed.get(encode((int(v),) + rest), (-1, None))[0] for v in views],
-                        dtype=np.int64)
+        keys = [array.metadata.encode_chunk_key((int(v),) + rest) for v in views]
+        if self.location.is_local:
+            folder = self.location.local_path(f"{ZARR_NAME}/{name}")
+            return np.array([_file_size(folder / key) for key in keys], dtype=np.int64)
+        listed = self.location.list_files(f"{ZARR_NAME}/{name}")
+        return np.array([listed.get(key, (-1, None))[0] for key in keys], dtype=np.int64)
 
     def done_mask(self, stage: str) -> np.ndarray:
         """(V,) bool: which views a view stage has marked done."""

@@ -71,7 +71,7 @@ def verify_task(ctx: RunContext, stage: str, views: tuple[int, ...], *after) -> 
 
 
 def check_by_listing(store, stage: str, read_back: str = "recent",
-                     recent_s: float = 600.0) -> tuple[list[int], list[int]]:
+                     recent_s: float = 120.0) -> tuple[list[int], list[int]]:
     """(views to read back, views lost) of the views ``stage`` has marked done, from listings
     only (the module docstring says why). Lost views (a chunk missing or empty) are forgotten
     here; the others are read back when ``read_back`` is all, or when their marker is within
