@@ -53,6 +53,7 @@ from pipeline.scene.sizing import describe_sizing, resolve_max_size
 from pipeline.stages.records import PlanContext, RunContext, Task, TaskReport, run_token
 from pipeline.stages.registry import REGISTRY
 from pipeline.stages.spec import Registry, Stage
+from pipeline.stages.verify import READ_BACK_HERE_TASKS
 from pipeline.store import FailureRecord, RunStore
 from pipeline.view_cost import estimate_line
 from tiling import ProductFrame, crs_ground_frame, ground_frame_from_cameras
@@ -289,13 +290,15 @@ class _Phases:
         return any(entry["computed"] for stage, entry in self.stats.items()
                    if not stage.startswith("verify_"))
 
-    def execute(self, tasks: Sequence, totals: dict[str, tuple[int, int]]) -> list[Outcome]:
+    def execute(self, tasks: Sequence, totals: dict[str, tuple[int, int]],
+                here: bool = False) -> list[Outcome]:
+        """Run ``tasks`` on the cluster (``here``, or without a client: in this process)."""
         if not tasks:
             return []
         started = time.time()
         bars = Progress(totals, self.progress, on_finished=self._log_task)
         try:
-            if self.client is None:
+            if self.client is None or here:
                 outcomes = run_in_process(tasks, bars)
             else:
                 outcomes = run_on_dask(self.client, tasks, bars,
@@ -384,8 +387,10 @@ def _verify(phases: _Phases) -> None:
     run = PlanContext(phases.run.store, phases.run.scene, phases.run.ctx, token=run_token())
     with phases.driver_s.timed("verify_plan"):
         tasks = [t for stage in phases.run.ctx.registry for t in stage.verify(run)]
+    # a few tasks (what a run wrote in its last seconds) are read back here, without waiting
+    # for fresh workers to start and import the stages; more go to the cluster
     with phases.driver_s.timed("verify"):
-        outcomes = phases.execute(tasks, {})
+        outcomes = phases.execute(tasks, {}, here=len(tasks) <= READ_BACK_HERE_TASKS)
     damaged = sorted({v for o in outcomes if o.report for v in o.report.failed})
     if damaged:
         log.warning("%d views had missing or corrupt chunks and are redone: %s", len(damaged),

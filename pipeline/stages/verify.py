@@ -41,6 +41,11 @@ MAX_VIEWS_PER_TASK = 256
 small enough that a resume of a few thousand views keeps every worker busy)."""
 BYTES_PER_TASK = 64 << 20
 """And at most this many bytes of one (H, W) float32 array's views at once."""
+READ_BACK_HERE_TASKS = 4
+"""A resume with at most this many read-back tasks (``verify_read_back: recent`` usually has
+one or two) runs them in the driver, not waiting for fresh workers to start and import the
+stages (on a 1,000-view resume that wait was most of the check's 15.7 s); more go to the
+cluster."""
 
 
 def views_per_task(height: int, width: int) -> int:

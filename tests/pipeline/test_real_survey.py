@@ -82,6 +82,7 @@ def test_the_products_lie_where_the_photos_were_taken(survey):
     page = (out / "report.html").read_text()
     assert "<td>photos registered</td><td class=\"num\">12 of 12</td>" in page
     assert "EPSG:32614" in page and (out / "report_files" / "sfm_cameras.png").is_file()
+    assert "<td>lens refinement</td>" in page and "kept: OPENCV and the principal point" in page
 
 
 def test_the_depth_maps_reproduce_the_tie_points(survey, capsys):
