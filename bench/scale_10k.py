@@ -11,8 +11,9 @@ compute is small and the driver and scheduler are what grows), in one invocation
    run's wall time): everything but the tasks' own compute, idle slots at phase tails included.
 2. The same run killed half way through the filter stage (SIGKILL of the process groups of
    the driver, the scheduler and the workers at once), then resumed on a fresh cluster; the merged cloud must be
-   byte-identical to the undisturbed run's. Resume verification share = the driver's "verify"
-   seconds (the read-back phase) / the resumed run's wall time.
+   byte-identical to the undisturbed run's. Resume verification share = the driver's
+   "verify_plan" + "verify" seconds (the listing and the read-back) / the resumed run's wall
+   time.
 
 Times on a shared machine are noisy: compare ratios from one invocation.
 
@@ -168,8 +169,13 @@ def killed_and_resumed(scene: Path, out: Path, views: int, workers: int, work: P
     wall = state["finished_unix"] - state["started_unix"]
     return {"filtered_at_kill": filtered_at_kill, "resume_wall_s": wall,
             "resume_driver_s": state["driver_s"],
-            "verify_share": state["driver_s"].get("verify", 0.0) / wall,
+            "verify_share": verify_s(state["driver_s"]) / wall,
             "resume_driver_rss_mb": state["driver_peak_rss_mb"]}
+
+
+def verify_s(driver_s: dict) -> float:
+    """The resume check's seconds: its listing (``verify_plan``) and its read-back."""
+    return driver_s.get("verify_plan", 0.0) + driver_s.get("verify", 0.0)
 
 
 def main() -> None:
@@ -213,7 +219,7 @@ def print_table(rows: list[dict]) -> None:
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         d = r["driver_s"]
-        resumed = (f"{r['resume_wall_s']:.1f} | {r['resume_driver_s'].get('verify', 0):.2f} | "
+        resumed = (f"{r['resume_wall_s']:.1f} | {verify_s(r['resume_driver_s']):.2f} | "
                    f"{100 * r['verify_share']:.2f}% | {r['identical']}") if "identical" in r \
             else "- | - | - | -"
         print(f"| {r['views']} | {r['wall_s']:.1f} | {r['driver_rss_mb']:.0f} | "

@@ -54,7 +54,7 @@ def test_every_photo_registers_in_the_photos_utm_zone(survey):
     r = result.georeference["gps_residuals"]
     # this 2014 compact camera's GPS jumps 5-25 m between photos 10 m apart along a straight
     # line, and its altitude climbs 20 m while the model's flight stays level: measured
-    # 10.7 m horizontal RMS (CE90 18.7 m)
+    # 10.7 m horizontal RMS (CE90 19.5 m)
     assert r["num"] == 12 and r["rms_horizontal_m"] < 15.0 and r["ce90_m"] < 25.0
 
 
