@@ -53,7 +53,7 @@ from pipeline.scene.sizing import describe_sizing, resolve_max_size
 from pipeline.stages.records import PlanContext, RunContext, Task, TaskReport, run_token
 from pipeline.stages.registry import REGISTRY
 from pipeline.stages.spec import Registry, Stage
-from pipeline.stages.verify import READ_BACK_HERE_TASKS
+from pipeline.stages.verify import read_back_here
 from pipeline.store import FailureRecord, RunStore
 from pipeline.view_cost import estimate_line
 from tiling import ProductFrame, crs_ground_frame, ground_frame_from_cameras
@@ -387,10 +387,10 @@ def _verify(phases: _Phases) -> None:
     run = PlanContext(phases.run.store, phases.run.scene, phases.run.ctx, token=run_token())
     with phases.driver_s.timed("verify_plan"):
         tasks = [t for stage in phases.run.ctx.registry for t in stage.verify(run)]
-    # a few tasks (what a run wrote in its last seconds) are read back here, without waiting
-    # for fresh workers to start and import the stages; more go to the cluster
+    # a small read-back (what a run wrote in its last seconds) runs here, without waiting for
+    # fresh workers to start and import the stages; a large one on the cluster
     with phases.driver_s.timed("verify"):
-        outcomes = phases.execute(tasks, {}, here=len(tasks) <= READ_BACK_HERE_TASKS)
+        outcomes = phases.execute(tasks, {}, here=read_back_here(tasks, phases.run.store))
     damaged = sorted({v for o in outcomes if o.report for v in o.report.failed})
     if damaged:
         log.warning("%d views had missing or corrupt chunks and are redone: %s", len(damaged),

@@ -41,11 +41,22 @@ MAX_VIEWS_PER_TASK = 256
 small enough that a resume of a few thousand views keeps every worker busy)."""
 BYTES_PER_TASK = 64 << 20
 """And at most this many bytes of one (H, W) float32 array's views at once."""
-READ_BACK_HERE_TASKS = 4
-"""A resume with at most this many read-back tasks (``verify_read_back: recent`` usually has
-one or two) runs them in the driver, not waiting for fresh workers to start and import the
-stages (on a 1,000-view resume that wait was most of the check's 15.7 s); more go to the
-cluster."""
+READ_BACK_HERE_BYTES = 256 << 20
+"""A resume whose read-back holds at most this many bytes (what ``verify_read_back: recent``
+finds: the views of a run's last seconds) reads them in the driver, not waiting for fresh
+workers to start and import the stages (on a 1,000-view resume that wait was most of the
+check's 15.7 s); more go to the cluster."""
+
+
+def read_back_here(tasks: list[Task], store) -> bool:
+    """Whether the read-back ``tasks`` are small enough for the driver
+    (``READ_BACK_HERE_BYTES``, counting every array of a view as float32)."""
+    _, height, width = store.shape
+    arrays = {}
+    for spec in store.registry.arrays:
+        arrays[f"verify_{spec.stage}"] = arrays.get(f"verify_{spec.stage}", 0) + 1
+    total = sum(len(t.items) * arrays.get(t.stage, 1) * 4 * height * width for t in tasks)
+    return total <= READ_BACK_HERE_BYTES
 
 
 def views_per_task(height: int, width: int) -> int:
