@@ -45,6 +45,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
+import crc32c
 import numpy as np
 import zarr
 from zarr.codecs import Crc32cCodec, ZstdCodec
@@ -598,6 +599,17 @@ class RunStore:
             for v in views:
                 self.read(name, v)              # raises, naming the chunk
             raise
+
+    def chunk_intact(self, name: str, view: int) -> bool:
+        """Whether array ``name``'s chunk of ``view`` is there and matches its crc32c checksum
+        (the last 4 bytes, little-endian, over the compressed bytes before them: zarr's
+        ``Crc32cCodec`` after zstd): what ``read`` checks, without decompressing."""
+        try:
+            data = self.location.read_bytes(self._chunk_name(name, view))
+        except FileNotFoundError:
+            return False
+        return len(data) >= 4 and \
+            crc32c.crc32c(memoryview(data)[:-4]) == int.from_bytes(data[-4:], "little")
 
     def read_view(self, stage: str, view: int) -> dict[str, np.ndarray]:
         """All arrays a view stage wrote for ``view``, by name."""

@@ -18,9 +18,8 @@ operating system had not yet written back: files renamed in the last seconds bef
 the window before the last marker, since nothing marked was written after it. A chunk
 damaged later (a bad disk, a stray edit) is only caught by ``all``.
 
-A task reads each of the stage's arrays for all its views at once (``RunStore.read_views``:
-one round trip to zarr's I/O loop per array, not one per view and array) and only when that
-read fails looks at its views one by one.
+A read-back task checks each chunk's crc32c checksum on its bytes (``RunStore.chunk_intact``),
+which is what reading it checks, without decompressing it.
 """
 
 from __future__ import annotations
@@ -32,7 +31,6 @@ import numpy as np
 
 from pipeline.stages.records import PlanContext, RunContext, Task, TaskReport, batches, task_key
 from pipeline.stages.worker import task_report
-from pipeline.store import CorruptChunkError
 
 log = logging.getLogger("d2hc.run")
 
@@ -65,14 +63,14 @@ def views_per_task(height: int, width: int) -> int:
 
 
 def _damaged(store, stage: str, views: tuple[int, ...]) -> tuple[int, ...]:
-    """The views of ``views`` with a missing or damaged chunk of ``stage`` (their markers
-    removed): one read per array, then per view only when one of them fails."""
-    for spec in (a for a in store.registry.arrays if a.stage == stage):
-        try:
-            store.read_views(spec.name, views)
-        except CorruptChunkError:
-            return tuple(v for v in views if not store.is_done(stage, v, verify=True))
-    return ()
+    """The views of ``views`` with a missing or damaged chunk of ``stage``, their markers
+    removed: each chunk's crc32c checked (``RunStore.chunk_intact``; what a read checks,
+    without decompressing)."""
+    arrays = [a.name for a in store.registry.arrays if a.stage == stage]
+    damaged = tuple(v for v in views if not all(store.chunk_intact(a, v) for a in arrays))
+    for v in damaged:
+        store.forget(stage, v)
+    return damaged
 
 
 def verify_task(ctx: RunContext, stage: str, views: tuple[int, ...], *after) -> TaskReport:
