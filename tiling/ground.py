@@ -140,7 +140,8 @@ def estimate_up(cam_from_world: np.ndarray, method: UpMethod = "auto",
                          f"expected 'auto', 'view_direction' or 'image_up'")
 
     centred = centres - centres.mean(axis=0)
-    _, s, vt = np.linalg.svd(centred, full_matrices=True)
+    # thin SVD: the full one also builds U, (V, V): 800 MB at 10,000 views
+    _, s, vt = np.linalg.svd(centred, full_matrices=False)
     s = np.concatenate([s, np.zeros(3 - len(s))])
     scale = max(s[0], 1e-300)
     spread_2d = s[0] > 0 and s[1] / scale >= collinear_ratio
