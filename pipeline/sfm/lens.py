@@ -7,7 +7,9 @@ decentred. On the caliterra survey's compact camera, OPENCV with the principal p
 after mapping brings the mean reprojection error from 0.53 to 0.31 px on 40 photos at 1600 px
 and from 0.21 to 0.17 px on 12 at 480 px, and both blocks find the same lens (principal point
 +29 / +19 px of 1600 from the centre, p1 0.003, p2 0.006, fx = fy to 1e-4). Left in the
-model, that residual distortion bends the epipolar lines the depth network searches along.
+model, that residual distortion bends the epipolar lines the depth network searches along: on
+the 40-photo block at 768 px the share of tie points whose depth the maps reproduce within
+0.25% rose from 0.790 to 0.929 with the refined lens (README, "Coarse to fine").
 
 Convention: parameters by COLMAP's names (``Camera.params_info``). Widening keeps the names the
 target shares with the source, takes ``fx`` and ``fy`` from ``f`` and ``k1`` from ``k``, and
@@ -53,8 +55,9 @@ class LensRefinement:
 
 
 def widened_params(camera: "pycolmap.Camera", model: str) -> list[float]:
-    """``camera``'s parameters carried into ``model`` (the projection unchanged: see the module
-    docstring); ValueError when either model is outside ``PERSPECTIVE_MODELS``."""
+    """``camera``'s parameters carried into ``model`` (the projection unchanged when ``model``
+    has every term of the camera's: see the module docstring; a simpler ``model`` drops the
+    terms it lacks); ValueError when either model is outside ``PERSPECTIVE_MODELS``."""
     for name in (camera.model.name, model):
         if name not in PERSPECTIVE_MODELS:
             raise ValueError(f"lens model {name}: only {', '.join(PERSPECTIVE_MODELS)} can be "

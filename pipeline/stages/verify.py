@@ -5,7 +5,8 @@ failed), so the plan that follows redoes it.
 Two checks (``cluster.verify_read_back``):
 
 - every done view, by listing (``check_by_listing``): one listing of the stage's markers and
-  one of each of its arrays; a view whose chunk is missing or empty is forgotten at once.
+  the size of each of its chunks (a ``stat`` each in a local folder, one listing per array
+  on object storage); a view whose chunk is missing or empty is forgotten at once.
 - read back and checksummed (crc32c), in tasks: under ``recent`` only the views marked done
   within ``cluster.verify_recent_s`` of the run's last marker (any stage's), under ``all``
   every one.
@@ -35,8 +36,8 @@ from pipeline.stages.worker import task_report
 log = logging.getLogger("d2hc.run")
 
 MAX_VIEWS_PER_TASK = 256
-"""At most this many views read back per verify task (one zarr read per array of the stage;
-small enough that a resume of a few thousand views keeps every worker busy)."""
+"""At most this many views read back per verify task (small enough that a resume of a few
+thousand views keeps every worker busy)."""
 BYTES_PER_TASK = 64 << 20
 """And at most this many bytes of one (H, W) float32 array's views at once."""
 READ_BACK_HERE_BYTES = 256 << 20
