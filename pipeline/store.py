@@ -467,13 +467,6 @@ class RunStore:
         return {self._parse_key(stage, name[:-5]): mtime for name, (_, mtime) in listed.items()
                 if name.endswith(".json") and "/" not in name and not name.startswith(".")}
 
-    def last_marked(self) -> float | None:
-        """The newest done marker's time over every stage (Unix seconds; None: no marker with a
-        time): when the run last finished a key, so at most an interruption's time."""
-        times = [t for stage in self.registry.names for t in self.done_times(stage).values()
-                 if t is not None]
-        return max(times, default=None)
-
     def chunk_sizes(self, name: str, views) -> np.ndarray:
         """(len(views),) int64: the size in bytes of array ``name``'s chunk of each of
         ``views``, -1 where there is none; no chunk is read (a local folder: one ``stat`` per
@@ -616,11 +609,7 @@ class RunStore:
         return {a.name: self.read(a.name, view) for a in self._stage_arrays(stage)}
 
     def damaged_arrays(self, stage: str, view: int) -> list[str]:
-        """Names of the stage's arrays whose chunk for ``view`` is missing or corrupt."""
-        damaged = []
-        for spec in self._stage_arrays(stage):
-            try:
-                self.read(spec.name, view)
-            except CorruptChunkError:
-                damaged.append(spec.name)
-        return damaged
+        """Names of the stage's arrays whose chunk for ``view`` is missing or corrupt
+        (``chunk_intact``)."""
+        return [spec.name for spec in self._stage_arrays(stage)
+                if not self.chunk_intact(spec.name, view)]

@@ -67,8 +67,7 @@ def _damaged(store, stage: str, views: tuple[int, ...]) -> tuple[int, ...]:
     """The views of ``views`` with a missing or damaged chunk of ``stage``, their markers
     removed: each chunk's crc32c checked (``RunStore.chunk_intact``; what a read checks,
     without decompressing)."""
-    arrays = [a.name for a in store.registry.arrays if a.stage == stage]
-    damaged = tuple(v for v in views if not all(store.chunk_intact(a, v) for a in arrays))
+    damaged = tuple(v for v in views if store.damaged_arrays(stage, v))
     for v in damaged:
         store.forget(stage, v)
     return damaged
@@ -90,8 +89,9 @@ def check_by_listing(store, stage: str, read_back: str = "recent",
     """(views to read back, views lost) of the views ``stage`` has marked done, from listings
     only (the module docstring says why). Lost views (a chunk missing or empty) are forgotten
     here; the others are read back when ``read_back`` is all, or when their marker is within
-    ``recent_s`` of the run's newest one (``RunStore.last_marked``), or has no time."""
-    times = store.done_times(stage)
+    ``recent_s`` of the run's newest one (any stage's), or has no time."""
+    marked = {name: store.done_times(name) for name in store.registry.names}
+    times = marked[stage]
     views = sorted(times)
     if not views:
         return [], []
@@ -104,7 +104,7 @@ def check_by_listing(store, stage: str, read_back: str = "recent",
     kept = [v for v, good in zip(views, ok) if good]
     if read_back == "all":
         return kept, lost
-    last = store.last_marked()
+    last = max((t for ts in marked.values() for t in ts.values() if t is not None), default=None)
     since = None if last is None else last - recent_s
     recent = [v for v in kept if since is None or times[v] is None or times[v] >= since]
     return recent, lost
