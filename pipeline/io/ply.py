@@ -1,5 +1,5 @@
-"""PLY point clouds with colours, normals and extra per-point attributes (written with numpy,
-read with open3d's tensor API).
+"""PLY point clouds with colours, normals and extra per-point attributes (written with numpy;
+read with numpy in that layout, with open3d's tensor API in any other).
 
 Layout written: binary little-endian; ``x y z`` double, ``nx ny nz`` float, ``red green blue``
 uchar, then one scalar property per extra attribute in its own type (e.g. ``c_geo`` float,
@@ -14,9 +14,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import open3d as o3d
 
 from pipeline.io.atomic import atomic_write
+from pipeline.io.ply_merge import PlyHeader, PlyLayoutError, read_ply_header
 
 _STANDARD = ("positions", "colors", "normals")
 _ATTRIBUTE_DTYPES = (np.float32, np.float64, np.int32, np.uint8, np.int8, np.int16, np.uint16,
@@ -88,13 +88,57 @@ def write_ply(path: str | os.PathLike, cloud: PlyCloud) -> None:
 
 
 def read_ply(path: str | os.PathLike) -> PlyCloud:
-    """Read a PLY point cloud; FileNotFoundError / ValueError naming the file."""
+    """Read a PLY point cloud; FileNotFoundError / ValueError naming the file.
+
+    The layout ``write_ply`` writes (binary little-endian scalars: COLMAP's ``fused.ply`` too)
+    is read with numpy, without importing open3d (about a second of a worker's first task);
+    any other layout open3d reads."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such PLY file")
     with open(path, "rb") as f:
         if not f.read(4).startswith(b"ply"):
             raise ValueError(f"{path}: not a PLY file (it does not start with 'ply')")
+    try:
+        return _read_binary(path, read_ply_header(path))
+    except PlyLayoutError:
+        return _read_with_open3d(path)
+
+
+_NUMPY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "<i2",
+                "int16": "<i2", "ushort": "<u2", "uint16": "<u2", "int": "<i4", "int32": "<i4",
+                "uint": "<u4", "uint32": "<u4", "float": "<f4", "float32": "<f4",
+                "double": "<f8", "float64": "<f8"}
+
+
+def _read_binary(path: Path, header: PlyHeader) -> PlyCloud:
+    names = [name for _, name in header.properties]
+    if len(set(names)) != len(names):
+        raise ValueError(f"{path}: a vertex property is listed twice ({names})")
+    if not {"x", "y", "z"} <= set(names):
+        raise ValueError(f"{path}: no vertex positions could be read (is it a point-cloud PLY?)")
+    record = np.fromfile(path, dtype=[(name, _NUMPY_TYPES[t]) for t, name in header.properties],
+                         count=header.count, offset=header.body_offset)
+
+    def stacked(fields, dtype):
+        return np.stack([record[f] for f in fields], axis=1).astype(dtype) \
+            if set(fields) <= set(names) else None
+
+    colors = stacked(("red", "green", "blue"), np.float64)
+    if colors is not None:
+        rgb_types = {t for t, name in header.properties if name in ("red", "green", "blue")}
+        if rgb_types - {"uchar", "uint8"}:             # float colours in [0, 1]
+            colors = np.round(colors * 255.0)
+        colors = np.clip(colors, 0, 255).astype(np.uint8)
+    taken = {"x", "y", "z", "nx", "ny", "nz", "red", "green", "blue"}
+    return PlyCloud(points=stacked(("x", "y", "z"), np.float64), colors=colors,
+                    normals=stacked(("nx", "ny", "nz"), np.float32),
+                    attributes={name: record[name].copy() for name in names if name not in taken})
+
+
+def _read_with_open3d(path: Path) -> PlyCloud:
+    import open3d as o3d
+
     pcd = o3d.t.io.read_point_cloud(str(path))
     if "positions" not in pcd.point:
         raise ValueError(f"{path}: no vertex positions could be read (is it a point-cloud PLY?)")

@@ -30,6 +30,11 @@ _SIZES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2,
 _MAX_HEADER_BYTES = 1 << 16
 
 
+class PlyLayoutError(ValueError):
+    """A readable PLY in a layout other than the one above (ASCII or big-endian, list
+    properties, faces): ``pipeline.io.ply.read_ply`` hands those to open3d."""
+
+
 @dataclass(frozen=True)
 class PlyHeader:
     """What the merge needs of a PLY header.
@@ -45,7 +50,8 @@ class PlyHeader:
 
 
 def read_ply_header(path: str | os.PathLike) -> PlyHeader:
-    """Parse the header of a binary little-endian point-cloud PLY; ValueError naming the file."""
+    """Parse the header of a binary little-endian point-cloud PLY; ValueError naming the file
+    (``PlyLayoutError`` when the file is a PLY of another layout)."""
     path = Path(path)
     with open(path, "rb") as f:
         head = f.read(_MAX_HEADER_BYTES)
@@ -65,15 +71,15 @@ def read_ply_header(path: str | os.PathLike) -> PlyHeader:
             if words[1] == "vertex":
                 count = int(words[2])
             elif int(words[2]) != 0:
-                raise ValueError(f"{path}: element {words[1]!r} is not supported (point clouds only)")
+                raise PlyLayoutError(f"{path}: element {words[1]!r} is not supported (point clouds only)")
         elif words[0] == "property":
             if elements[-1:] != ["vertex"]:
                 continue
             if words[1] == "list" or words[1] not in _SIZES:
-                raise ValueError(f"{path}: property {' '.join(words[1:])!r} is not a scalar")
+                raise PlyLayoutError(f"{path}: property {' '.join(words[1:])!r} is not a scalar")
             properties.append((words[1], words[2]))
     if fmt != "binary_little_endian 1.0":
-        raise ValueError(f"{path}: format {fmt!r}; only binary_little_endian 1.0 can be merged")
+        raise PlyLayoutError(f"{path}: format {fmt!r}; only binary_little_endian 1.0 can be merged")
     if count is None:
         raise ValueError(f"{path}: no vertex element")
     header = PlyHeader(count, tuple(properties), end + len(b"end_header\n"),

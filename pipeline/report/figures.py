@@ -63,7 +63,10 @@ def kept_share_chart(shares: np.ndarray, labels: Sequence[str]) -> bytes:
 
 
 def depth_prob_preview(depth: np.ndarray, prob: np.ndarray, title: str) -> bytes:
-    """Depth (colour map and bar, invalid pixels white) beside probability (gray, 0 to 1)."""
+    """Depth (colour map and bar, invalid pixels white) beside probability (gray, 0 to 1).
+
+    The panels are placed at fixed offsets in inches (no layout solver: a report draws one per
+    previewed view, and constrained layout took most of a preview's time)."""
     depth = subsample(depth, PREVIEW_WIDTH_PX).astype(np.float64)
     prob = subsample(prob, PREVIEW_WIDTH_PX)
     valid = np.isfinite(depth) & (depth > 0)
@@ -73,17 +76,26 @@ def depth_prob_preview(depth: np.ndarray, prob: np.ndarray, title: str) -> bytes
         hi = lo + 1e-6
     h, w = depth.shape
     panel_w = min(max(w / DPI, 3.0), PREVIEW_WIDTH_PX / DPI)   # small maps drawn larger
-    fig = Figure(figsize=(2 * panel_w + 2.0, panel_w * h / w + 0.8), layout="constrained")
-    ax_d, ax_p = fig.subplots(1, 2)
+    panel_h = panel_w * h / w
+    margin, title_h, bar_w, bar_gap, bar_labels = 0.1, 0.3, 0.12, 0.06, 0.75  # inches
+    fig_w = 2 * (panel_w + bar_gap + bar_w + bar_labels) + 2 * margin
+    fig_h = panel_h + title_h + 2 * margin
+    fig = Figure(figsize=(fig_w, fig_h))
     cmap = _colormap("viridis").with_extremes(bad="white")
-    im = ax_d.imshow(shown, cmap=cmap, vmin=lo, vmax=hi, interpolation="nearest")
-    fig.colorbar(im, ax=ax_d, fraction=0.046, pad=0.02, label="depth (m)")
-    ax_d.set_title(f"{title}: depth", fontsize=9)
-    im = ax_p.imshow(prob, cmap="gray", vmin=0.0, vmax=1.0, interpolation="nearest")
-    fig.colorbar(im, ax=ax_p, fraction=0.046, pad=0.02, label="probability")
-    ax_p.set_title(f"{title}: probability", fontsize=9)
-    for ax in (ax_d, ax_p):
+    panels = ((shown, cmap, lo, hi, "depth", "depth (m)"),
+              (prob, "gray", 0.0, 1.0, "probability", "probability"))
+    x = margin
+    for data, colours, vmin, vmax, name, label in panels:
+        ax = fig.add_axes((x / fig_w, margin / fig_h, panel_w / fig_w, panel_h / fig_h))
+        im = ax.imshow(data, cmap=colours, vmin=vmin, vmax=vmax, interpolation="nearest",
+                       aspect="auto")
+        ax.set_title(f"{title}: {name}", fontsize=9)
         ax.set_axis_off()
+        bar = fig.add_axes(((x + panel_w + bar_gap) / fig_w, margin / fig_h, bar_w / fig_w,
+                            panel_h / fig_h))
+        fig.colorbar(im, cax=bar, label=label)
+        bar.tick_params(labelsize=8)
+        x += panel_w + bar_gap + bar_w + bar_labels
     return _png(fig)
 
 
