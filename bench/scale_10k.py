@@ -9,6 +9,9 @@ compute is small and the driver and scheduler are what grows), in one invocation
    own time by activity (plan, submit, verify, ...) is what it writes into ``OUT/run.json``.
    Overhead share = 1 - (sum of the task seconds in ``OUT/tasks.jsonl``) / (task slots x the
    run's wall time): everything but the tasks' own compute, idle slots at phase tails included.
+   Beside it, the CPU seconds of each role's processes (driver, scheduler, workers: the nannies
+   and their worker processes), sampled while the run goes on: on a machine where the
+   scheduler and the driver share the workers' cores, their CPU is taken from the task slots.
 2. The same run killed half way through the filter stage (SIGKILL of the process groups of
    the driver, the scheduler and the workers at once), then resumed on a fresh cluster; the merged cloud must be
    byte-identical to the undisturbed run's. Resume verification share = the driver's
@@ -31,8 +34,11 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
+
+import psutil
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
@@ -53,6 +59,43 @@ def vm_hwm_mb(pid: int) -> float:
     except OSError:
         pass
     return float("nan")
+
+
+class CpuMeter:
+    """CPU seconds (user + system) of process trees by role, sampled every ``period`` s on a
+    thread until ``stop``: a process's last sample counts, so a tree's children that finish
+    between samples are missed by at most one period of their CPU."""
+
+    def __init__(self, roots: dict[str, list[int]], period: float = 0.5):
+        self.roots, self.period = roots, period
+        self.last: dict[int, tuple[str, float]] = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _sample(self) -> None:
+        for role, pids in self.roots.items():
+            for pid in pids:
+                with contextlib.suppress(psutil.Error):
+                    root = psutil.Process(pid)
+                    for proc in [root, *root.children(recursive=True)]:
+                        with contextlib.suppress(psutil.Error):
+                            times = proc.cpu_times()
+                            self.last[proc.pid] = (role, times.user + times.system)
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.period):
+            self._sample()
+
+    def stop(self) -> dict[str, float]:
+        """{role: CPU seconds} so far; the sampling ends."""
+        self._sample()
+        self._stop.set()
+        self._thread.join()
+        totals = {role: 0.0 for role in self.roots}
+        for role, seconds in self.last.values():
+            totals[role] += seconds
+        return totals
 
 
 class Cluster:
@@ -137,16 +180,22 @@ def undisturbed(scene: Path, out: Path, workers: int, work: Path) -> dict:
     shutil.rmtree(out, ignore_errors=True)
     cluster = Cluster(workers, work / "cluster")
     try:
+        before = CpuMeter({"scheduler": [cluster.scheduler.pid],
+                           "workers": [w.pid for w in cluster.workers]}).stop()
         proc = cluster.driver(scene, out)
+        meter = CpuMeter({"driver": [proc.pid], "scheduler": [cluster.scheduler.pid],
+                          "workers": [w.pid for w in cluster.workers]})
         state = finished_run(proc, out, "undisturbed run")
+        cpu = meter.stop()
         scheduler_mb = vm_hwm_mb(cluster.scheduler.pid)
     finally:
         cluster.kill()
+    cpu = {role: seconds - before.get(role, 0.0) for role, seconds in cpu.items()}
     wall = state["finished_unix"] - state["started_unix"]
     tasks = task_seconds(out, state["started_unix"])
     return {"wall_s": wall, "task_s": tasks, "driver_s": state["driver_s"],
             "driver_rss_mb": state["driver_peak_rss_mb"], "scheduler_rss_mb": scheduler_mb,
-            "overhead": 1 - tasks / (workers * wall)}
+            "overhead": 1 - tasks / (workers * wall), "cpu_s": cpu}
 
 
 def killed_and_resumed(scene: Path, out: Path, views: int, workers: int, work: Path) -> dict:
@@ -215,16 +264,19 @@ def main() -> None:
 
 def print_table(rows: list[dict]) -> None:
     print("| views | wall s | driver RSS MiB | scheduler RSS MiB | plan s | submit s | record s "
-          "| overhead | resume wall s | verify s | verify share | identical |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "| overhead | CPU s: driver / scheduler / workers (tasks) | resume wall s | verify s "
+          "| verify share | identical |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         d = r["driver_s"]
         resumed = (f"{r['resume_wall_s']:.1f} | {verify_s(r['resume_driver_s']):.2f} | "
                    f"{100 * r['verify_share']:.2f}% | {r['identical']}") if "identical" in r \
             else "- | - | - | -"
+        cpu = r["cpu_s"]
         print(f"| {r['views']} | {r['wall_s']:.1f} | {r['driver_rss_mb']:.0f} | "
               f"{r['scheduler_rss_mb']:.0f} | {d.get('plan', 0):.2f} | {d.get('submit', 0):.2f} | "
-              f"{d.get('record', 0):.2f} | {100 * r['overhead']:.1f}% | {resumed} |")
+              f"{d.get('record', 0):.2f} | {100 * r['overhead']:.1f}% | {cpu['driver']:.1f} / "
+              f"{cpu['scheduler']:.1f} / {cpu['workers']:.1f} ({r['task_s']:.1f}) | {resumed} |")
     if len(rows) > 1:
         a, b = rows[0], rows[-1]
         print(f"{b['views']} vs {a['views']} views: wall x{b['wall_s'] / a['wall_s']:.2f}, driver RSS "

@@ -242,11 +242,15 @@ cluster:
   dashboard_address: "127.0.0.1:8787"
   # Inference tasks ask for the Dask resource GPU=1 (workers started with --resources GPU=1).
   use_gpu: false
-  # Views per infer task: a worker reads the task's next view while it infers the current one
-  # (raise it when one view takes well under 0.2 s).
-  infer_views_per_task: 2
-  # Views per filter task.
-  filter_views_per_task: 4
+  # Views per infer task (a worker reads the task's next view while it infers the current
+  # one); auto: tasks of about task_target_s by the start-up estimate of a view's time, 2 to 64
+  # views, few enough for 4 tasks per task slot.
+  infer_views_per_task: auto
+  # Views per filter task; auto: as for infer, by the filter's time per view (at least 4).
+  filter_views_per_task: auto
+  # About how long an auto-sized task lasts, seconds (each Dask task costs the scheduler and
+  # the driver milliseconds of CPU).
+  task_target_s: 2.0
   # Tiles per fuse task (neighbours in the plan): a task reads and back-projects each of its
   # tiles' views once, however many of its tiles the view feeds.
   fuse_tiles_per_task: 4

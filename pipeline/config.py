@@ -376,11 +376,17 @@ class ClusterSection:
     port there; "0.0.0.0:8787" opens it to the network); None = no dashboard."""
     use_gpu: bool = False
     """Inference tasks ask for the Dask resource GPU=1 (workers started with --resources GPU=1)."""
-    infer_views_per_task: int = 2
-    """Views per infer task: a worker reads a task's next view while it infers the current one
-    (raise it when a view takes well under 0.2 s)."""
-    filter_views_per_task: int = 4
-    """Views per filter task."""
+    infer_views_per_task: int | Literal["auto"] = "auto"
+    """Views per infer task (a worker reads a task's next view while it infers the current
+    one); auto: tasks of about ``task_target_s`` by the start-up estimate of a view's time, at
+    least 2 views, at most 64 and few enough for 4 tasks per task slot
+    (``pipeline.task_sizing``)."""
+    filter_views_per_task: int | Literal["auto"] = "auto"
+    """Views per filter task; auto: as for infer, by the filter's time per view at this size
+    and ``filter.num_neighbors``, at least 4."""
+    task_target_s: float = 2.0
+    """About how long an auto-sized task lasts: a Dask task costs the scheduler and the driver
+    milliseconds of CPU, a share of the run that grows as tasks shrink."""
     fuse_tiles_per_task: int = 4
     """Tiles per fuse task (neighbours in the plan): a task reads and back-projects each of
     its tiles' views once, however many of its tiles the view feeds."""
@@ -404,10 +410,16 @@ class ClusterSection:
         for name in ("n_workers", "task_retries"):
             if getattr(self, name) < 0:
                 raise ValueError(f"cluster.{name} must be >= 0, got {getattr(self, name)}")
-        for name in ("threads_per_worker", "infer_views_per_task", "filter_views_per_task",
-                     "fuse_tiles_per_task"):
+        for name in ("threads_per_worker", "fuse_tiles_per_task"):
             if getattr(self, name) < 1:
                 raise ValueError(f"cluster.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("infer_views_per_task", "filter_views_per_task"):
+            value = getattr(self, name)
+            if value != "auto" and not (isinstance(value, int) and value >= 1):
+                raise ValueError(f"cluster.{name} must be auto or an integer >= 1, got "
+                                 f"{value!r}")
+        if not self.task_target_s > 0:
+            raise ValueError(f"cluster.task_target_s must be > 0, got {self.task_target_s}")
         if self.verify_read_back not in ("recent", "all"):
             raise ValueError(f"cluster.verify_read_back must be recent or all, got "
                              f"{self.verify_read_back!r}")

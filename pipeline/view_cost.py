@@ -245,11 +245,22 @@ def estimate_line(config: RunConfig, scene: Scene) -> str:
     """``describe_view_cost`` of ``scene_view_cost``, or why there is no estimate (the
     estimator cannot run here: no CUDA device, no checkpoint file); an estimate never stops a
     run (its workers may have what this machine lacks)."""
+    return scene_estimate(config, scene)[1]
+
+
+def scene_estimate(config: RunConfig, scene: Scene) -> tuple[ViewCost | None, str]:
+    """(``scene_view_cost``, ``estimate_line``'s line); (None, why not) without an estimate."""
     try:
-        return describe_view_cost(scene_view_cost(config, scene))
+        cost = scene_view_cost(config, scene)
     except (ValueError, OSError, RuntimeError) as exc:
         first = str(exc).strip().splitlines()
-        return f"estimate: not available on this machine ({first[0] if first else exc})"
+        return None, f"estimate: not available on this machine ({first[0] if first else exc})"
+    return cost, describe_view_cost(cost)
+
+
+def view_seconds(cost: ViewCost) -> float:
+    """Seconds of one view as the run infers it: compiled when it compiles, else eagerly."""
+    return cost.eager_s if cost.compiled_s is None else cost.compiled_s
 
 
 def _seconds(seconds: float) -> str:

@@ -55,7 +55,8 @@ from pipeline.stages.registry import REGISTRY
 from pipeline.stages.spec import Registry, Stage
 from pipeline.stages.verify import read_back_here
 from pipeline.store import FailureRecord, RunStore
-from pipeline.view_cost import estimate_line
+from pipeline.task_sizing import task_sizes
+from pipeline.view_cost import scene_estimate, view_seconds
 from tiling import ProductFrame, crs_ground_frame, ground_frame_from_cameras
 
 log = logging.getLogger("d2hc.run")
@@ -197,6 +198,8 @@ class PreparedRun:
     scene: Scene
     ctx: RunContext
     resumed: bool
+    view_seconds: float | None = None
+    """The start-up estimate of one view's inference, seconds (None: not measured)."""
 
 
 def prepare_run(scene_path: str | os.PathLike, out: str | os.PathLike, config: RunConfig,
@@ -248,8 +251,12 @@ def prepare_run(scene_path: str | os.PathLike, out: str | os.PathLike, config: R
                                     to_dict(config), restart_from=restart_from)
     location.write_text(CONFIG_FILE, "# resolved config of the last d2hc run in this folder\n"
                         + config_yaml(config))
-    if log.isEnabledFor(logging.INFO) and len(store.done_keys("infer")) < len(scene):
-        log.info("%s", estimate_line(config, scene))   # about a second of measuring
+    view_s = None
+    if len(store.done_keys("infer")) < len(scene) and (
+            log.isEnabledFor(logging.INFO) or config.cluster.infer_views_per_task == "auto"):
+        cost, line = scene_estimate(config, scene)   # about a second of measuring
+        log.info("%s", line)
+        view_s = None if cost is None else view_seconds(cost)
     cameras = np.stack([v.cam_from_world for v in scene.views])
     if config.scene.crs is None:
         frame = ground_frame_from_cameras(cameras, method=config.ground.up_method)
@@ -261,7 +268,31 @@ def prepare_run(scene_path: str | os.PathLike, out: str | os.PathLike, config: R
                      scene_fingerprint=prints["scene"], checkpoint_fingerprint=checkpoint,
                      ground_frame=frame.to_dict(), product_frame=products.to_dict(),
                      config=config, registry=registry)
-    return PreparedRun(store, scene, ctx, resumed)
+    return PreparedRun(store, scene, ctx, resumed, view_s)
+
+
+def sized_tasks(run: PreparedRun, threads: int) -> PreparedRun:
+    """``run`` with auto ``cluster.infer_views_per_task`` / ``filter_views_per_task`` resolved
+    (``pipeline.task_sizing``) for a cluster of ``threads`` task slots (an adaptive one's
+    ``adapt_max`` workers when more), logged; unchanged when both are set."""
+    config = run.ctx.config
+    cluster = config.cluster
+    if "auto" not in (cluster.infer_views_per_task, cluster.filter_views_per_task):
+        return run
+    width, height = max(((v.width, v.height) for v in run.scene.views),
+                        key=lambda s: s[0] * s[1])
+    pending = len(run.scene) - min(len(run.store.done_keys("infer")),
+                                   len(run.store.done_keys("filter")))
+    slots = max(threads, (cluster.adapt_max or 0) * cluster.threads_per_worker, 1)
+    sizes = task_sizes(cluster.infer_views_per_task, cluster.filter_views_per_task,
+                       run.view_seconds, width, height, config.filter.num_neighbors,
+                       max(pending, 1), slots, cluster.task_target_s)
+    log.info("tasks: %d views per infer task, %d per filter task (%s)", sizes.infer,
+             sizes.filter, sizes.reason)
+    cluster = replace(cluster, infer_views_per_task=sizes.infer,
+                      filter_views_per_task=sizes.filter)
+    ctx = replace(run.ctx, config=replace(config, cluster=cluster))
+    return replace(run, ctx=ctx)
 
 
 # --- executing phases ---------------------------------------------------------------------------
@@ -547,6 +578,7 @@ def _run_pipeline(scene_path, out, config, restart_from, client, progress, clock
             state["scheduler"] = scheduler
             state.update(clusters.task_slots(active))   # read by d2hc status's estimate
             _write_run_state(out, state)
+            run = sized_tasks(run, state["threads"])
             if config.cluster.use_gpu and active is not None and not clusters.gpu_workers(active):
                 log.warning("cluster.use_gpu: no worker has the resource GPU yet; infer tasks "
                             "wait for one (start workers with --resources GPU=1)")
