@@ -102,9 +102,14 @@ def check_run_folder(out: str | os.PathLike) -> None:
                              "a writable folder")
 
 
-def warn_if_short_of_space(out: str | os.PathLike, needed_bytes: int, log) -> None:
-    """Log a warning when the free space under ``out`` is below what the run still needs."""
+def warn_if_short_of_space(out: str | os.PathLike, run_bytes: int, log) -> None:
+    """Log a warning when the free space under ``out`` is below what the run still needs: its
+    ``run_bytes`` less what ``out`` holds already (counted only when the disk has less free
+    than the whole run: a walk of a resumed run folder's files, 80,000 at 10,000 views)."""
     free = shutil.disk_usage(existing_parent(Path(out))).free
+    if free >= run_bytes:
+        return
+    needed_bytes = run_bytes - folder_bytes(Path(out))
     if free < needed_bytes:
         mount, device = mount_of(out)
         log.warning("OUT %s on %s (%s): %s free, the run writes about %s; it stops when the disk "

@@ -37,8 +37,8 @@ import numpy as np
 from configs.loader import to_dict
 from pipeline.config import RunConfig, config_yaml, crs_wkt, stage_config
 from pipeline.fingerprint import config_fingerprint, file_fingerprint, scene_fingerprint
-from pipeline.disk import (RunFolderError, check_run_folder, disk_error_message, folder_bytes,
-                           is_disk_error, refuse_url, run_bytes_estimate, warn_if_short_of_space)
+from pipeline.disk import (RunFolderError, check_run_folder, disk_error_message, is_disk_error,
+                           refuse_url, run_bytes_estimate, warn_if_short_of_space)
 from pipeline.georef import check_scene_in_crs
 from pipeline.run_folder import (CONFIG_FILE, RUN_STATE_FILE, TASK_LOG_FILE, driver_alive,
                                  read_run_state, read_tile_plan, work_folder)
@@ -242,8 +242,7 @@ def prepare_run(scene_path: str | os.PathLike, out: str | os.PathLike, config: R
             shutil.rmtree(out, ignore_errors=True)
         raise
     if location.is_local:
-        warn_if_short_of_space(out, run_bytes_estimate(len(scene), height, width)
-                               - folder_bytes(out), log)
+        warn_if_short_of_space(out, run_bytes_estimate(len(scene), height, width), log)
     checkpoint = checkpoint_fingerprint(config)
     prints = fingerprints(scene, config, checkpoint, registry)
     resumed = location.exists("store.zarr/zarr.json")

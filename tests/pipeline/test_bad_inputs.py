@@ -552,3 +552,28 @@ def test_a_view_with_no_sources_fails_alone_and_status_says_why(run_scene, tmp_p
     status = capsys.readouterr().out
     assert "infer 00000000" in status and "no source views" in status
     assert (out / "merged.ply").is_file()            # the other views completed
+
+
+def test_the_space_warning_counts_what_the_folder_holds_already(mounted):
+    """A resumed run needs only what it has not written: no warning while the free space
+    covers the rest, one naming OUT once it does not."""
+    import logging
+
+    from pipeline.disk import warn_if_short_of_space
+
+    out = mounted("2m") / "out"
+    out.mkdir()
+    (out / "written").write_bytes(b"\1" * (1 << 20))
+    free = shutil.disk_usage(out).free
+    records = []
+    handler = logging.Handler()
+    handler.emit = records.append
+    log = logging.getLogger("test_space_warning")
+    log.addHandler(handler)
+    try:
+        warn_if_short_of_space(out, free + (1 << 20) - 4096, log)    # the rest fits
+        assert records == []
+        warn_if_short_of_space(out, free + (1 << 20) + (1 << 19), log)
+        assert len(records) == 1 and str(out) in records[0].getMessage()
+    finally:
+        log.removeHandler(handler)
