@@ -20,8 +20,10 @@ import torch
 
 from pipeline.cli import main
 
+# one torch thread: the suite runs in two processes on two cores, and two threads each then
+# stall at every parallel region (a full-disk test took 38 s instead of 3.5 s)
 FAST = ["--scheduler", "synchronous", "--no-progress", "--set", "model.estimator=planesweep",
-        "--set", "model.depth.num_depths=8"]
+        "--set", "model.depth.num_depths=8", "--set", "model.torch_threads=1"]
 
 
 @pytest.fixture(scope="module")

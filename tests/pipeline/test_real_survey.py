@@ -20,7 +20,8 @@ from pipeline.sfm.photos import scan_photos
 
 PHOTOS = Path(__file__).resolve().parents[1] / "data" / "caliterra" / "photos"
 RUN = ["--scheduler", "synchronous", "--no-progress", "--set", "model.estimator=planesweep",
-       "--set", "model.depth.num_depths=24", "--set", "scene.max_size_px=160"]
+       "--set", "model.depth.num_depths=24", "--set", "scene.max_size_px=160",
+       "--set", "model.torch_threads=1"]
 
 
 @pytest.fixture(scope="module")

@@ -21,8 +21,10 @@ from pipeline.tiepoint_eval import evaluate_tiepoints, model_to_scene_shift
 from test_readers_colmap import OPENCV, POINTS, _build_model, _pose
 
 PINHOLE = {1: ("PINHOLE", 120, 96, [100.0, 104.0, 60.5, 48.25])}
+# one torch thread: the suite runs in two processes on two cores, and two threads each then
+# stall at every parallel region (a full-disk test took 38 s instead of 3.5 s)
 FAST = ["--scheduler", "synchronous", "--no-progress", "--set", "model.estimator=planesweep",
-        "--set", "model.depth.num_depths=8"]
+        "--set", "model.depth.num_depths=8", "--set", "model.torch_threads=1"]
 SHIFT = np.array([500_000.0, 5_000_000.0, 300.0])
 SEEN = np.ones((len(POINTS), 4), bool)
 SEEN[4, 3] = False                       # point 4: a track of 3 images, not seen by view 3
