@@ -139,6 +139,15 @@ def _file_size(path: Path) -> int:
         return -1
 
 
+
+def _checked_body(chunk: bytes) -> memoryview | None:
+    """A chunk's compressed bytes when its trailing crc32c (4 bytes, little-endian: zarr's
+    ``Crc32cCodec`` after zstd) matches them, else None."""
+    body = memoryview(chunk)[:-4]
+    if len(chunk) < 4 or crc32c.crc32c(body) != int.from_bytes(chunk[-4:], "little"):
+        return None
+    return body
+
 class RunStore:
     """Handle on a run folder; cheap to create, pickles as its path and stage registry.
 
@@ -585,14 +594,13 @@ class RunStore:
         for v in views:
             if not 0 <= v < self.shape[0]:
                 raise IndexError(f"read({name}): view {v} out of range 0..{self.shape[0] - 1}")
-            if self.location.is_local and not self._chunk_path(name, v).exists():
-                return self.read(name, v)       # raises, naming the missing chunk
-        if self.location.is_local and self._own_codecs(name):
-            rows = self._read_chunk_files(name, views)
+        if self.location.is_local:
+            rows = self._read_chunk_files(name, views) if self._own_codecs(name) else None
             if rows is not None:
                 return rows
-            for v in views:
-                self.read(name, v)              # raises, naming the damaged chunk
+            for v in views:                     # zarr would fill a missing chunk in silently
+                if not self._chunk_path(name, v).exists():
+                    return self.read(name, v)   # raises, naming the missing chunk
         try:
             return self._array(name).get_orthogonal_selection((np.asarray(views, np.int64),))
         except (_MissingChunk, ValueError, RuntimeError):  # missing (object storage) or damaged
@@ -611,15 +619,17 @@ class RunStore:
         """Rows ``views`` of array ``name`` decoded straight from their local chunk files (a
         file read, a checksum and a zstd decode each: about 25x faster than zarr's chunk
         pipeline for the per-view scalars the tile plan reads at 10,000 views); None when a
-        chunk fails its checksum."""
+        chunk is missing or fails its checksum."""
         array = self._array(name)
         dtype, item = array.dtype.newbyteorder("<"), tuple(array.chunks[1:])
         rows = np.empty((len(views), *item), dtype=array.dtype)
         zstd = Zstd()
         for i, v in enumerate(views):
-            data = self._chunk_path(name, v).read_bytes()
-            body = memoryview(data)[:-4]
-            if len(data) < 4 or crc32c.crc32c(body) != int.from_bytes(data[-4:], "little"):
+            try:
+                body = _checked_body(self._chunk_path(name, v).read_bytes())
+            except FileNotFoundError:
+                return None
+            if body is None:
                 return None
             rows[i] = np.frombuffer(zstd.decode(body), dtype=dtype).reshape(item)
         return rows
@@ -632,8 +642,7 @@ class RunStore:
             data = self.location.read_bytes(self._chunk_name(name, view))
         except FileNotFoundError:
             return False
-        return len(data) >= 4 and \
-            crc32c.crc32c(memoryview(data)[:-4]) == int.from_bytes(data[-4:], "little")
+        return _checked_body(data) is not None
 
     def read_view(self, stage: str, view: int) -> dict[str, np.ndarray]:
         """All arrays a view stage wrote for ``view``, by name."""

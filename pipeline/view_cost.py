@@ -215,7 +215,7 @@ def scene_view_cost(config: RunConfig, scene: Scene) -> ViewCost:
     from pipeline.inference import resolve_estimator
 
     model = resolve_estimator(config.model)
-    width, height = max(((v.width, v.height) for v in scene.views), key=lambda s: s[0] * s[1])
+    width, height = scene.largest_view_size()
     neighbours = max((len(v.neighbors) for v in scene.views), default=0)
     sources = min(model.num_source_views, neighbours) or model.num_source_views
     return measure_view_cost(model, width, height, 1 + sources, typical_num_depths(scene, model),

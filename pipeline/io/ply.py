@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.io.atomic import atomic_write
-from pipeline.io.ply_merge import PlyHeader, PlyLayoutError, read_ply_header
+from pipeline.io.ply_merge import PLY_DTYPES, PlyHeader, PlyLayoutError, read_ply_header
 
 _STANDARD = ("positions", "colors", "normals")
 _ATTRIBUTE_DTYPES = (np.float32, np.float64, np.int32, np.uint8, np.int8, np.int16, np.uint16,
@@ -105,19 +105,13 @@ def read_ply(path: str | os.PathLike) -> PlyCloud:
         return _read_with_open3d(path)
 
 
-_NUMPY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "<i2",
-                "int16": "<i2", "ushort": "<u2", "uint16": "<u2", "int": "<i4", "int32": "<i4",
-                "uint": "<u4", "uint32": "<u4", "float": "<f4", "float32": "<f4",
-                "double": "<f8", "float64": "<f8"}
-
-
 def _read_binary(path: Path, header: PlyHeader) -> PlyCloud:
     names = [name for _, name in header.properties]
     if len(set(names)) != len(names):
         raise ValueError(f"{path}: a vertex property is listed twice ({names})")
     if not {"x", "y", "z"} <= set(names):
         raise ValueError(f"{path}: no vertex positions could be read (is it a point-cloud PLY?)")
-    record = np.fromfile(path, dtype=[(name, _NUMPY_TYPES[t]) for t, name in header.properties],
+    record = np.fromfile(path, dtype=[(name, PLY_DTYPES[t]) for t, name in header.properties],
                          count=header.count, offset=header.body_offset)
 
     def stacked(fields, dtype):
@@ -127,13 +121,17 @@ def _read_binary(path: Path, header: PlyHeader) -> PlyCloud:
     colors = stacked(("red", "green", "blue"), np.float64)
     if colors is not None:
         rgb_types = {t for t, name in header.properties if name in ("red", "green", "blue")}
-        if rgb_types - {"uchar", "uint8"}:             # float colours in [0, 1]
-            colors = np.round(colors * 255.0)
-        colors = np.clip(colors, 0, 255).astype(np.uint8)
+        colors = colors.astype(np.uint8) if rgb_types <= {"uchar", "uint8"} else \
+            _float_colours_u8(colors)
     taken = {"x", "y", "z", "nx", "ny", "nz", "red", "green", "blue"}
     return PlyCloud(points=stacked(("x", "y", "z"), np.float64), colors=colors,
                     normals=stacked(("nx", "ny", "nz"), np.float32),
                     attributes={name: record[name].copy() for name in names if name not in taken})
+
+
+def _float_colours_u8(colors: np.ndarray) -> np.ndarray:
+    """Float colours in [0, 1] as uint8."""
+    return np.clip(np.round(colors * 255.0), 0, 255).astype(np.uint8)
 
 
 def _read_with_open3d(path: Path) -> PlyCloud:
@@ -144,8 +142,8 @@ def _read_with_open3d(path: Path) -> PlyCloud:
         raise ValueError(f"{path}: no vertex positions could be read (is it a point-cloud PLY?)")
     points = pcd.point.positions.numpy().astype(np.float64)
     colors = pcd.point.colors.numpy() if "colors" in pcd.point else None
-    if colors is not None and colors.dtype != np.uint8:   # float colours in [0, 1]
-        colors = np.clip(np.round(colors * 255.0), 0, 255).astype(np.uint8)
+    if colors is not None and colors.dtype != np.uint8:
+        colors = _float_colours_u8(colors)
     normals = pcd.point.normals.numpy().astype(np.float32) if "normals" in pcd.point else None
     attributes = {name: pcd.point[name].numpy().reshape(-1) for name in pcd.point
                   if name not in _STANDARD}

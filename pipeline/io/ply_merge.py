@@ -24,9 +24,12 @@ import numpy as np
 
 from pipeline.io.atomic import atomic_write
 
-_SIZES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2,
-          "uint16": 2, "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4,
-          "double": 8, "float64": 8}
+PLY_DTYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "<i2",
+              "int16": "<i2", "ushort": "<u2", "uint16": "<u2", "int": "<i4", "int32": "<i4",
+              "uint": "<u4", "uint32": "<u4", "float": "<f4", "float32": "<f4",
+              "double": "<f8", "float64": "<f8"}
+"""PLY scalar property type -> the little-endian numpy dtype of its values."""
+_SIZES = {name: np.dtype(dtype).itemsize for name, dtype in PLY_DTYPES.items()}
 _MAX_HEADER_BYTES = 1 << 16
 
 

@@ -278,8 +278,7 @@ def sized_tasks(run: PreparedRun, threads: int) -> PreparedRun:
     cluster = config.cluster
     if "auto" not in (cluster.infer_views_per_task, cluster.filter_views_per_task):
         return run
-    width, height = max(((v.width, v.height) for v in run.scene.views),
-                        key=lambda s: s[0] * s[1])
+    width, height = run.scene.largest_view_size()
     pending = len(run.scene) - min(len(run.store.done_keys("infer")),
                                    len(run.store.done_keys("filter")))
     slots = max(threads, (cluster.adapt_max or 0) * cluster.threads_per_worker, 1)

@@ -136,6 +136,10 @@ class Scene:
                              f"got {self.world_offset!r}")
         object.__setattr__(self, "world_offset", offset)
 
+    def largest_view_size(self) -> tuple[int, int]:
+        """(width, height) of the view with the most pixels."""
+        return max(((v.width, v.height) for v in self.views), key=lambda s: s[0] * s[1])
+
     def __len__(self) -> int:
         return len(self.views)
 
