@@ -98,3 +98,19 @@ def test_round_trip_serialisation_and_bounds():
     assert np.isnan(ground_bounds(frame, np.full((3, 3), np.nan))).all()
     with pytest.raises(ValueError, match="rotation"):
         GroundFrame(np.diag([1.0, 1.0, -1.0]), np.zeros(3))
+
+
+def test_a_point_maps_to_the_same_bits_in_any_batch():
+    """Tile membership and bounds are decided on ground coordinates computed in batches of
+    different sizes (a view, a tile, a chunk of the merged cloud): each point must get the same
+    bits whichever batch it is in, and agree with the rotation to rounding."""
+    cams, _ = _grid_rig(np.random.default_rng(5))
+    frame = ground_frame_from_cameras(cams)
+    pts = np.random.default_rng(6).normal(size=(1000, 3)) * 1e4
+    whole = frame.to_ground(pts)
+    np.testing.assert_array_equal(np.concatenate([frame.to_ground(pts[:7]),
+                                                  frame.to_ground(pts[7:])]), whole)
+    np.testing.assert_array_equal(np.stack([frame.to_ground(p) for p in pts[:20]]), whole[:20])
+    np.testing.assert_array_equal(frame.to_ground(pts.reshape(10, 100, 3)).reshape(-1, 3), whole)
+    expected = (pts - frame.origin_world) @ frame.ground_from_world.T
+    np.testing.assert_allclose(whole, expected, rtol=0, atol=1e-9)
