@@ -41,19 +41,26 @@ def subsample(array: np.ndarray, max_size: int) -> np.ndarray:
     return np.asarray(array[::step, ::step])
 
 
-def kept_share_chart(shares: np.ndarray, labels: Sequence[str]) -> bytes:
-    """Bar chart of the share of pixels the filter kept, one bar per view (in %)."""
+def kept_share_chart(shares: np.ndarray, labels: Sequence[str] | None = None) -> bytes:
+    """Bar chart of the share of pixels the filter kept, one bar per view (in %), the views'
+    ``labels`` under the bars when there are at most 40 (else none are needed). Past 200 views
+    the bars are drawn as one filled step outline (the same picture, without an artist per bar:
+    a thousand bars took over a second to draw)."""
     n = len(shares)
     fig = Figure(figsize=(min(14.0, max(6.0, 0.25 * n + 2)), 3.2), layout="constrained")
     ax = fig.add_subplot()
     x = np.arange(n)
-    ax.bar(x, 100 * shares, width=0.8 if n < 200 else 1.0, color="#3b75af", linewidth=0)
+    if n < 200:
+        ax.bar(x, 100 * shares, width=0.8, color="#3b75af", linewidth=0)
+    else:
+        ax.stairs(100 * shares, np.arange(n + 1) - 0.5, fill=True, color="#3b75af",
+                  linewidth=0)
     ax.axhline(100 * float(np.median(shares)), color="#d62728", linewidth=1, linestyle="--",
                label="median")
     ax.set_ylabel("pixels kept (%)")
     ax.set_ylim(0, max(1.0, 105 * float(shares.max())))
     ax.set_xlim(-0.6, n - 0.4)
-    if n <= 40:
+    if n <= 40 and labels is not None:
         ax.set_xticks(x, labels, rotation=60, ha="right", fontsize=7)
     else:
         ax.set_xlabel("view (in index order)")

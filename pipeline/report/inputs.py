@@ -205,20 +205,34 @@ def evenly_spaced(items: list, count: int) -> list:
     return [items[i] for i in picks]
 
 
-def filter_kept_shares(store, views: list[int]) -> tuple[list[int], np.ndarray, list[str]]:
+def filter_kept_shares(store, views: list[int], block_bytes: int = 64 << 20
+                       ) -> tuple[list[int], np.ndarray, list[str]]:
     """(views read, the share of each one's pixels the filter kept, errors of views whose mask
-    could not be read), reading one mask at a time."""
+    could not be read). Masks are read a block of views at a time (``RunStore.read_views``,
+    at most ``block_bytes`` of them); a block with an unreadable mask is read again view by
+    view, so that one bad chunk costs only its own view."""
     from pipeline.store import CorruptChunkError
 
+    _, height, width = store.shape
+    block = max(1, block_bytes // max(1, height * width))
     read, shares, errors = [], [], []
-    for v in views:
+    for start in range(0, len(views), block):
+        chunk = views[start:start + block]
         try:
-            mask = store.read("mask", v)
-        except CorruptChunkError as exc:
-            errors.append(str(exc))
-            continue
-        read.append(v)
-        shares.append(np.count_nonzero(mask) / mask.size)
+            masks = store.read_views("mask", chunk)
+        except CorruptChunkError:
+            masks = None
+        for i, v in enumerate(chunk):
+            if masks is None:
+                try:
+                    mask = store.read("mask", v)
+                except CorruptChunkError as exc:
+                    errors.append(str(exc))
+                    continue
+            else:
+                mask = masks[i]
+            read.append(v)
+            shares.append(np.count_nonzero(mask) / mask.size)
     return read, np.asarray(shares, dtype=np.float64), errors
 
 

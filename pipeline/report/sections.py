@@ -204,10 +204,14 @@ def filter_section(run: RunFolder, images: Images) -> Markup:
     views, shares, errors = filter_kept_shares(run.store, sample)
     body = Markup()
     if len(views):
-        labels = [view_label(run.store, "filter", v) for v in views]
+        # a label reads the view's done marker: only those the chart or the text shows
+        labels = ([view_label(run.store, "filter", v) for v in views] if len(views) <= 40
+                  else None)
         body += image(images.add("filter_kept.png", figures.kept_share_chart(shares, labels)),
                       "share of pixels kept per view")
         lo, hi = int(np.argmin(shares)), int(np.argmax(shares))
+        if labels is None:
+            labels = {i: view_label(run.store, "filter", views[i]) for i in (lo, hi)}
         scope = (f"{len(views)} filtered views" if len(sample) == len(done)
                  else f"{len(views)} of {len(done)} filtered views (evenly spaced)")
         body += para(f"Pixels kept by the filter over {scope} of {run.store.shape[0]}: "

@@ -242,3 +242,50 @@ def test_reopening_with_another_shape_is_a_clear_error(tmp_path):
     with pytest.raises(ValueError, match="missing"):
         RunStore.create_or_open(tmp_path / "new", REGISTRY, V, H, W, {"scene": "x"},
                                 CONFIG)
+
+
+def test_report_reads_kept_shares_in_blocks_and_names_a_damaged_mask(tmp_path):
+    """The report's kept-pixel shares read the masks a block at a time; a damaged mask costs
+    only its own view (named in the error), whichever block it falls in."""
+    from pipeline.report.inputs import filter_kept_shares
+
+    store = _store(tmp_path)
+    for view in range(V):
+        store.write_view("filter", view, **_filter_arrays(view))
+    expected = [_filter_arrays(v)["mask"].mean() for v in range(V)]
+    for block_bytes in (1, 2 * H * W, 1 << 20):       # a view, two views, all at once
+        views, shares, errors = filter_kept_shares(store, list(range(V)), block_bytes)
+        assert views == list(range(V)) and not errors
+        np.testing.assert_allclose(shares, expected, rtol=1e-12)
+    path = _chunk_file(store, "mask", 3)
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+    for block_bytes in (1, 2 * H * W, 1 << 20):
+        views, shares, errors = filter_kept_shares(store, list(range(V)), block_bytes)
+        assert views == [0, 1, 2, 4, 5]
+        np.testing.assert_allclose(shares, [expected[v] for v in views], rtol=1e-12)
+        assert len(errors) == 1 and "mask" in errors[0] and "3" in errors[0]
+
+
+def test_chunks_the_store_writes_are_the_bytes_zarr_writes(tmp_path):
+    """Per-view chunks are written straight to their files (not through zarr's chunk
+    pipeline): each must be the very bytes zarr writes for the same values, read back by
+    zarr itself, and a rewrite must replace the old chunk whole."""
+    import zarr
+
+    store = _store(tmp_path)
+    arrays = {**_infer_arrays(0), **_filter_arrays(0)}
+    store.write_view("infer", 0, **_infer_arrays(0))
+    store.write_view("filter", 0, **_filter_arrays(0))
+    group = zarr.open_group(tmp_path / "out" / "store.zarr", mode="r+")
+    for name, value in arrays.items():
+        array = group[name].with_config({"write_empty_chunks": True})
+        array[5] = np.asarray(value).astype(array.dtype)          # zarr's own write
+        assert _chunk_file(store, name, 0).read_bytes() == _chunk_file(store, name, 5).read_bytes()
+        np.testing.assert_array_equal(array[0], value)
+    store.write_view("infer", 0, **_infer_arrays(3))              # rewritten whole
+    np.testing.assert_array_equal(group["depth"][0], _infer_arrays(3)["depth"])
+    np.testing.assert_array_equal(store.read("prob", 0), _infer_arrays(3)["prob"])
+    leftovers = [p for p in (tmp_path / "out" / "store.zarr").rglob("*") if ".tmp-" in p.name]
+    assert leftovers == []
