@@ -5,7 +5,9 @@ Keys: tile ids. One task per ``cluster.fuse_tiles_per_task`` tiles, consecutive 
 (neighbours, which share most of their views): a task reads each of its tiles' views once,
 back-projects it once (colours and normals when asked) and hands its points to the tiles that
 own them (``fusion.tile_cloud.TileAssembler``: a point belongs to the tile whose core holds
-it, or its voxel's centre), so no point is in two tiles. Fingerprint ``config/fuse``. On a
+it, or its voxel's centre), so no point is in two tiles. Tasks run largest first (priority:
+the points of the views their tiles read), so that the stage ends on small tasks instead of
+one slot finishing a large one while the others wait. Fingerprint ``config/fuse``. On a
 resume a tile whose PLY or keys are missing or hold another count than its marker is fused
 again.
 """
@@ -47,7 +49,8 @@ def plan(run: PlanContext) -> list[Task]:
     for i in range(0, len(pending), size):
         group = tuple((t.index, t.id, t.views) for t in pending[i:i + size])
         tasks.append(Task(task_key("fuse", group[0][1], run.token), "fuse",
-                          tuple(t[1] for t in group), task, (run.ctx, group, grid)))
+                          tuple(t[1] for t in group), task, (run.ctx, group, grid),
+                          priority=sum(t.view_points for t in pending[i:i + size])))
     return tasks
 
 

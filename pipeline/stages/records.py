@@ -101,6 +101,14 @@ class PlanContext:
     token: str = ""
     computed_anything: bool = False
     batch: list = field(default_factory=list)
+    _done_times: dict = field(default_factory=dict, repr=False)
+
+    def done_times(self, stage: str) -> dict:
+        """``RunStore.done_times(stage)``, listed once for this context (the resume check of
+        each view stage asks for every stage's markers)."""
+        if stage not in self._done_times:
+            self._done_times[stage] = self.store.done_times(stage)
+        return self._done_times[stage]
 
     @property
     def tile_plan(self) -> TilePlan | None:

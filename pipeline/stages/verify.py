@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -84,14 +85,17 @@ def verify_task(ctx: RunContext, stage: str, views: tuple[int, ...], *after) -> 
                        computed=ok, failed=damaged)
 
 
-def check_by_listing(store, stage: str, read_back: str = "recent",
-                     recent_s: float = 120.0) -> tuple[list[int], list[int]]:
+def check_by_listing(store, stage: str, read_back: str = "recent", recent_s: float = 120.0,
+                     done_times: Callable[[str], dict] | None = None
+                     ) -> tuple[list[int], list[int]]:
     """(views to read back, views lost) of the views ``stage`` has marked done, from listings
     only (the module docstring says why). Lost views (a chunk missing or empty) are forgotten
     here; the others are read back when ``read_back`` is all, or when their marker is within
-    ``recent_s`` of the run's newest one (any stage's), or has no time."""
-    marked = {name: store.done_times(name) for name in store.registry.names}
-    times = marked[stage]
+    ``recent_s`` of the run's newest one (any stage's), or has no time. ``done_times(stage)``
+    lists a stage's markers (default ``store.done_times``; the driver's lists each stage once
+    for all the view stages it checks); the other stages' are listed only under recent."""
+    done_times = done_times or store.done_times
+    times = done_times(stage)
     views = sorted(times)
     if not views:
         return [], []
@@ -104,7 +108,8 @@ def check_by_listing(store, stage: str, read_back: str = "recent",
     kept = [v for v, good in zip(views, ok) if good]
     if read_back == "all":
         return kept, lost
-    last = max((t for ts in marked.values() for t in ts.values() if t is not None), default=None)
+    marked = [times] + [done_times(name) for name in store.registry.names if name != stage]
+    last = max((t for ts in marked for t in ts.values() if t is not None), default=None)
     since = None if last is None else last - recent_s
     recent = [v for v in kept if since is None or times[v] is None or times[v] >= since]
     return recent, lost
@@ -115,7 +120,7 @@ def verify_views(run: PlanContext, stage: str) -> list[Task]:
     reading back the chunks of the views it names (``views_per_task`` a task)."""
     cluster = run.ctx.config.cluster
     views, lost = check_by_listing(run.store, stage, cluster.verify_read_back,
-                                   cluster.verify_recent_s)
+                                   cluster.verify_recent_s, run.done_times)
     if lost:
         log.warning("%s: %d views marked done have a missing or empty chunk and are redone: %s",
                     stage, len(lost), lost[:20])

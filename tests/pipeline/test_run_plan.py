@@ -82,3 +82,29 @@ def test_task_peak_memory_is_the_workers_own_not_its_spawning_parents():
     child.join()
     del ballast
     assert 10 < child_peak < 450, child_peak   # the child's interpreter + numpy + torch imports
+
+
+def test_fuse_tasks_run_largest_first(tmp_path):
+    """Fuse tasks of unequal size: the scheduler is told to start the largest (by the points of
+    the views their tiles read) first, so the stage does not end with one slot busy on a large
+    task while the others wait; every tile is still planned exactly once."""
+    from pipeline.run_folder import TileEntry, TilePlan, write_tile_plan
+    from pipeline.stages import fuse
+    from tiling import GroundFrame, TileGrid
+
+    out = tmp_path / "out"
+    config = load_run_config(None, ["cluster.fuse_tiles_per_task=2"])
+    ctx = RunContext(str(out), "/x", str(out / "work"), "s", "c", {}, {}, config, REGISTRY)
+    store = RunStore.create_or_open(out, REGISTRY, 6, 8, 8,
+                                    {n: "x" for n in REGISTRY.fingerprint_names}, {})
+    grid = TileGrid.covering(GroundFrame(np.eye(3), np.zeros(3)), np.array([0, 0, 50, 10.0]),
+                             10.0, 0.0)
+    points = [10, 50, 30, 50, 5]       # tasks: (t0, t1) 60, (t2, t3) 80, (t4) 5
+    tiles = tuple(TileEntry(i, f"t_000_{i:03d}", (i,), p) for i, p in enumerate(points))
+    write_tile_plan(out, TilePlan(grid, tiles, tuple(range(5)), sum(points)))
+    store.mark_done("tile", "run")
+    tasks = fuse.plan(PlanContext(store, Scene("/x", "mvsnet", ()), ctx, token="tok"))
+    assert sorted(item for t in tasks for item in t.items) == sorted(t.id for t in tiles)
+    by_priority = sorted(tasks, key=lambda t: -t.priority)
+    assert [t.items for t in by_priority] == [("t_000_002", "t_000_003"),
+                                               ("t_000_000", "t_000_001"), ("t_000_004",)]
