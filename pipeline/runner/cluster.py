@@ -44,6 +44,10 @@ class WorkerSetup(WorkerPlugin):
         tune_malloc()
         slots = max(1, worker.state.nthreads) * self.workers_per_host
         torch.set_num_threads(self.torch_threads or max(1, usable_cpus() // slots))
+        # the stages' modules, which a worker's first task of each stage would otherwise
+        # import on the run's critical path (the driver registers this plugin while it reads
+        # the scene, so these imports overlap its preparation)
+        import pipeline.stages.registry  # noqa: F401
 
 
 def workers_per_host(client) -> int:
@@ -119,6 +123,39 @@ def connect(cluster: ClusterSection):
             client.close()
         finally:
             quiet.setLevel(level)
+
+
+class BackgroundClient:
+    """``open_client`` entered on a thread of its own for an external scheduler
+    (``cluster.scheduler_address``), so that connecting and the workers' set-up (the
+    ``WorkerSetup`` plugin: torch and the stages' imports) overlap the driver's preparation of
+    the run. Used as a context manager it waits for the client (raising what stopped it) and
+    leaves ``open_client`` on exit; ``abandon()`` leaves it when the run stops before using it.
+    """
+
+    def __init__(self, cluster: ClusterSection, torch_threads: int):
+        from concurrent.futures import ThreadPoolExecutor
+
+        self._stack = contextlib.ExitStack()
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="d2hc-connect")
+        self._future = self._pool.submit(self._stack.enter_context,
+                                         open_client(cluster, torch_threads))
+        self._pool.shutdown(wait=False)
+
+    def __enter__(self):
+        return self._future.result()
+
+    def __exit__(self, *exc_info) -> bool:
+        return bool(self._stack.__exit__(*exc_info))
+
+    def abandon(self) -> None:
+        """Wait for the connection (any error it met is dropped: the run's own is the one to
+        tell), then close it."""
+        try:
+            self._future.result()
+        except BaseException:        # noqa: BLE001 - nothing was entered, nothing to close
+            return
+        self._stack.close()
 
 
 @contextlib.contextmanager

@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from configs.loader import to_dict
+from pipeline.cluster_sizing import SYNCHRONOUS
 from pipeline.config import RunConfig, config_yaml, crs_wkt, stage_config
 from pipeline.fingerprint import config_fingerprint, file_fingerprint, scene_fingerprint
 from pipeline.disk import (RunFolderError, check_run_folder, disk_error_message, is_disk_error,
@@ -482,6 +483,28 @@ def _clear_downstream(store: RunStore, registry: Registry, stage: Stage, planned
     store.clear(stale)
 
 
+def _connect_early(config: RunConfig, client) -> clusters.BackgroundClient | None:
+    """For an external scheduler (and no client given), the connection started now, on a
+    thread, while the driver prepares the run: the workers import torch and the stages
+    meanwhile instead of after it (at 10,000 views about 4 s of every task slot). None
+    otherwise: a LocalCluster starts after the scene has been read, so that a refused scene
+    is told at once, with no cluster to start and stop first."""
+    if client is not None or config.cluster.scheduler_address in (None, "", SYNCHRONOUS):
+        return None
+    return clusters.BackgroundClient(config.cluster, config.model.torch_threads)
+
+
+@contextlib.contextmanager
+def _abandoned_on_error(connecting: clusters.BackgroundClient | None):
+    """The early connection closed when the block raises (the run stops before using it)."""
+    try:
+        yield
+    except BaseException:
+        if connecting is not None:
+            connecting.abandon()
+        raise
+
+
 @contextlib.contextmanager
 def _client_for(config: RunConfig, client):
     if client is not None:
@@ -561,16 +584,18 @@ def _run_pipeline(scene_path, out, config, restart_from, client, progress, clock
     from pipeline.stages.worker import peak_rss_mb
 
     prepare_clock = time.perf_counter()
-    run = prepare_run(scene_path, out, config, restart_from, registry)
-    prepare_s = time.perf_counter() - prepare_clock
-    out = run_location(run.ctx.out)
-    state = {"state": "running", "pid": os.getpid(), "host": socket.gethostname(),
-             "scene": run.ctx.scene_path, "started_unix": started,
-             "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(started))}
-    _write_run_state(out, state)
+    connecting = _connect_early(config, client)
+    with _abandoned_on_error(connecting):
+        run = prepare_run(scene_path, out, config, restart_from, registry)
+        prepare_s = time.perf_counter() - prepare_clock
+        out = run_location(run.ctx.out)
+        state = {"state": "running", "pid": os.getpid(), "host": socket.gethostname(),
+                 "scene": run.ctx.scene_path, "started_unix": started,
+                 "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(started))}
+        _write_run_state(out, state)
     phases, scheduler = None, ""
     try:
-        with _client_for(config, client) as active:
+        with (connecting or _client_for(config, client)) as active:
             scheduler = clusters.describe_client(active)
             log.info("%s", scheduler)
             state["scheduler"] = scheduler

@@ -109,26 +109,57 @@ def run_in_process(tasks: Sequence[Task], progress: Progress | None = None) -> l
     return list(outcomes.values())
 
 
+def _submit(client, tasks: Sequence[Task], retries: int) -> dict:
+    """{task key: future} of ``tasks`` (in dependency order), sent to the scheduler as one
+    graph per run of consecutive tasks that need the same resources, not one graph per task:
+    a scheduler takes milliseconds over each graph it is sent, and at 10,000 views the first
+    task waited 2 s for 500 single-task graphs. Within a graph a dependency is a reference to
+    its key, across graphs its future; the ones outside ``tasks`` are done already. Each
+    task's ``priority`` travels as a per-key annotation, its function and arguments as bytes
+    (``pipeline.task_payload``) that only the workers unpickle."""
+    from dask._task_spec import Task as GraphTask
+    from dask._task_spec import TaskRef
+
+    from pipeline.task_payload import packed, run_packed
+
+    keys = {t.key for t in tasks}
+    futures: dict = {}
+    runs: list[list[Task]] = []
+    for task in tasks:
+        if runs and runs[-1][0].resources == task.resources:
+            runs[-1].append(task)
+        else:
+            runs.append([task])
+    for run in runs:
+        graph = {}
+        for task in run:
+            deps = [futures[d] if d in futures else TaskRef(d) for d in task.deps if d in keys]
+            graph[task.key] = GraphTask(task.key, run_packed, packed(task.func, task.args),
+                                        *deps)
+        priority = {t.key: t.priority for t in run}
+        submitted = client.get(graph, list(graph), sync=False, resources=run[0].resources,
+                               retries=retries,
+                               priority=priority.__getitem__ if any(priority.values()) else 0)
+        futures.update(zip(graph, submitted))
+    return futures
+
+
 def run_on_dask(client, tasks: Sequence[Task], progress: Progress | None = None,
                 retries: int = 1, timings: dict | None = None) -> list[Outcome]:
-    """Submit ``tasks`` to ``client`` (keys = task keys) and collect them as they complete.
+    """Submit ``tasks`` to ``client`` (keys = task keys; ``_submit``) and collect them as they
+    complete.
 
-    Dependencies are passed as futures, so the scheduler orders the work and moves only the
-    small reports. Tasks are not pure (``pure=False``): they write files. On interrupt the
-    futures are cancelled. ``timings["submit"]`` (when given) grows by the seconds spent
-    submitting.
+    Dependencies are passed as references, so the scheduler orders the work and moves only the
+    small reports. Keys are the tasks' own (never a hash of their inputs): they write files.
+    On interrupt the futures are cancelled. ``timings["submit"]`` (when given) grows by the
+    seconds spent submitting.
     """
     from distributed import as_completed
 
     progress = progress or Progress(_stage_totals(tasks), enabled=False)
-    futures, task_of = {}, {}
     clock = time.perf_counter()
-    for task in tasks:
-        deps = [futures[d] for d in task.deps if d in futures]
-        future = client.submit(task.func, *task.args, *deps, key=task.key, pure=False,
-                               resources=task.resources, retries=retries, priority=task.priority)
-        futures[task.key] = future
-        task_of[future.key] = task
+    futures = _submit(client, tasks, retries)
+    task_of = {futures[task.key].key: task for task in tasks}
     if timings is not None:
         timings["submit"] = timings.get("submit", 0.0) + time.perf_counter() - clock
     outcomes = []

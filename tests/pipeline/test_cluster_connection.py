@@ -185,3 +185,28 @@ def test_a_scheduler_that_dies_mid_run_stops_it_resumably(run_scene, tmp_path, c
     assert main(["status", str(out)]) == 3
     status = capsys.readouterr().out
     assert "stopped" in status and f"{len(kept)}/8" in status, status
+
+
+# --- connecting while the run is prepared ----------------------------------------------------
+def test_a_refused_scene_on_an_external_scheduler_is_told_and_leaves_no_client(tmp_path, capsys):
+    """With ``--scheduler`` the driver connects while it reads the scene. A scene it refuses is
+    still the error the user sees (exit 2, naming the scene), and the connection made
+    meanwhile is closed: the scheduler has no client of the run left."""
+    from distributed import LocalCluster
+
+    scene = tmp_path / "scene"
+    (scene / "cams").mkdir(parents=True)        # a scene folder with no views
+    (scene / "pair.txt").write_text("0\n")
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False,
+                      dashboard_address=":0") as cluster:
+        before = set(cluster.scheduler.clients)
+        code = main(["run", str(scene), str(tmp_path / "out"), "--scheduler",
+                     cluster.scheduler_address, "--no-progress"])
+        assert code == 2
+        line = capsys.readouterr().err.strip().splitlines()[-1]
+        assert str(scene) in line, line
+        deadline = time.monotonic() + 10
+        while set(cluster.scheduler.clients) - before and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert set(cluster.scheduler.clients) - before == set()
+    assert not (tmp_path / "out").exists()
