@@ -175,12 +175,34 @@ def flight_plane_up(centres: np.ndarray, view_up: np.ndarray, trials: int = 300,
     return normal, best
 
 
-def _fit_plane_similarity(model_xy: np.ndarray, gps_xy: np.ndarray) -> complex:
-    """Least squares ``gps - mean = a (model - mean)`` in complex form: a = scale e^(i angle)."""
-    m = model_xy[:, 0] + 1j * model_xy[:, 1]
-    g = gps_xy[:, 0] + 1j * gps_xy[:, 1]
-    m0, g0 = m - m.mean(), g - g.mean()
-    return complex(np.vdot(m0, g0) / max(np.vdot(m0, m0).real, 1e-300))
+GROSS_ERROR_FACTOR = 3.0
+"""GPS fixes farther than this many ``threshold_m`` from the fit are left out of it (gross
+errors); nearer ones all count, with Huber weights."""
+
+
+def _weighted_plane_similarity(m: np.ndarray, g: np.ndarray, w: np.ndarray) -> tuple[complex,
+                                                                                   complex]:
+    """Weighted least squares ``g = a m + b`` in complex form (a = scale e^(i angle)):
+    (a, b)."""
+    w = w / w.sum()
+    m0, g0 = m - w @ m, g - w @ g
+    a = complex(np.vdot(w * m0, g0) / max(float(w @ np.abs(m0) ** 2), 1e-300))
+    return a, complex(w @ g - a * (w @ m))
+
+
+def _huber_plane_similarity(m: np.ndarray, g: np.ndarray, a: complex, b: complex,
+                            delta: float) -> tuple[complex, complex]:
+    """``g = a m + b`` (complex, as ``_weighted_plane_similarity``) fitted with Huber's loss
+    (quadratic within ``delta`` metres, linear beyond) by reweighted least squares from
+    (a, b): a convex problem, so the fit has one minimum, whatever the start."""
+    for _ in range(100):
+        w = delta / np.maximum(np.abs(g - (a * m + b)), delta)
+        a_new, b_new = _weighted_plane_similarity(m, g, w)
+        step = abs(a_new - a) * np.abs(m - m.mean()).max() + abs(b_new - b)
+        a, b = a_new, b_new
+        if step < 1e-9 * max(1.0, delta):
+            break
+    return a, b
 
 
 def fit_ground_similarity(centres_model: np.ndarray, up_model: np.ndarray, gps: np.ndarray,
@@ -190,12 +212,18 @@ def fit_ground_similarity(centres_model: np.ndarray, up_model: np.ndarray, gps: 
     altitude drift and to flight lines that leave a 3D fit's roll unconstrained.
 
     The model's ``up`` (3,) is turned to +Z; scale, heading and horizontal shift are fitted to
-    the horizontal GPS positions by RANSAC over pairs of cameras (inliers within
-    ``threshold_m``) and least squares on the inliers; the height shift is the median of GPS
-    altitude minus scaled model height over the inliers.
+    the horizontal GPS positions: RANSAC over pairs of cameras (inliers within
+    ``threshold_m``) starts it, then a Huber fit (weights 1 within ``threshold_m``, falling as
+    1/residual beyond) over every camera within ``GROSS_ERROR_FACTOR`` thresholds of it, until
+    that set stops changing. Every fix of consumer GPS counts: a fit to the RANSAC inliers
+    alone changed its scale by 13% between runs of COLMAP that differed in float rounding (12
+    caliterra photos, 8 of 12 "inliers", a different 8 each time); the Huber fit moves with its
+    input as smoothly as least squares. The height shift is the median of GPS altitude minus
+    scaled model height over the cameras fitted.
 
     Args: centres_model (N, 3), gps (N, 3) X east, Y north, Z altitude (metres), N >= 2.
-    Returns: (scale, R (3, 3), t (3,), inliers (N,) bool) with gps ~ scale R c + t.
+    Returns: (scale, R (3, 3), t (3,), inliers (N,) bool: within ``threshold_m`` horizontally)
+    with gps ~ scale R c + t.
     """
     c = np.asarray(centres_model, np.float64) @ rotation_to_z(up_model).T
     g = np.asarray(gps, np.float64)
@@ -205,37 +233,35 @@ def fit_ground_similarity(centres_model: np.ndarray, up_model: np.ndarray, gps: 
 
     m, gg = c[:, 0] + 1j * c[:, 1], g[:, 0] + 1j * g[:, 1]   # horizontal positions, complex
 
-    def residuals(a: complex, inliers: np.ndarray) -> np.ndarray:
-        b = (gg[inliers] - a * m[inliers]).mean()
-        return np.abs(gg - (a * m + b))
-
     rng = np.random.default_rng(seed)
-    best = np.zeros(n, dtype=bool)
+    best, start = np.zeros(n, dtype=bool), None
     pairs = rng.integers(0, n, size=(trials, 2))
     for i, j in pairs[pairs[:, 0] != pairs[:, 1]]:
         dm = m[j] - m[i]
         if abs(dm) < 1e-12:
             continue
         a = (gg[j] - gg[i]) / dm
-        sample = np.zeros(n, dtype=bool)
-        sample[[i, j]] = True
-        inliers = residuals(a, sample) <= threshold_m
+        inliers = np.abs(gg - (a * m + (gg[i] - a * m[i]))) <= threshold_m
         if inliers.sum() > best.sum():
-            best = inliers
+            best, start = inliers, (a, gg[i] - a * m[i])
     if best.sum() < 2:
         best = np.ones(n, dtype=bool)
-    for _ in range(3):   # refit on the inliers, then take the inliers of the refit
-        a = _fit_plane_similarity(c[best, :2], g[best, :2])
-        refit = residuals(a, best) <= threshold_m
-        if refit.sum() < 2 or np.array_equal(refit, best):
+        start = _weighted_plane_similarity(m, gg, np.ones(n))
+    a, b = start
+    fitted = None
+    for _ in range(10):   # the cameras to fit, from the current fit; then the Huber fit to them
+        kept = np.abs(gg - (a * m + b)) <= GROSS_ERROR_FACTOR * threshold_m
+        if kept.sum() < 2:
+            kept = best
+        if fitted is not None and np.array_equal(kept, fitted):
             break
-        best = refit
-    a = _fit_plane_similarity(c[best, :2], g[best, :2])
+        fitted = kept
+        a, b = _huber_plane_similarity(m[kept], gg[kept], a, b, threshold_m)
     scale, angle = abs(a), float(np.angle(a))
     heading = np.array([[np.cos(angle), -np.sin(angle), 0.0],
                         [np.sin(angle), np.cos(angle), 0.0], [0.0, 0.0, 1.0]])
     R = heading @ rotation_to_z(up_model)
     moved = scale * np.asarray(centres_model, np.float64) @ R.T
-    t = np.array([*(g[best, :2] - moved[best, :2]).mean(axis=0),
-                  np.median(g[best, 2] - moved[best, 2])])
-    return scale, R, t, best
+    t = np.array([b.real, b.imag, np.median(g[fitted, 2] - moved[fitted, 2])])
+    inliers = np.abs(gg - (a * m + b)) <= threshold_m
+    return scale, R, t, inliers

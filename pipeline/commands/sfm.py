@@ -91,7 +91,7 @@ def run(args: argparse.Namespace) -> int:
                          refine_camera_model=(None if args.refine_camera_model.lower() == "none"
                                               else args.refine_camera_model),
                          refine_principal_point=not args.no_refine_principal_point,
-                         gps_accuracy_m=args.gps_accuracy,
+                         gps_accuracy_m=args.gps_accuracy, random_seed=args.seed,
                          exhaustive_max_photos=args.exhaustive_max, parallel=parallel)
     result = run_sfm(args.photos, args.workspace, options,
                      progress=not args.no_progress and sys.stderr.isatty(), cluster=cluster,
@@ -126,6 +126,9 @@ def register(subparsers) -> None:
                         help="the final adjustment keeps the principal point at the centre")
     parser.add_argument("--gps-accuracy", type=float, default=10.0, metavar="M",
                         help="GPS accuracy in metres: the alignment's RANSAC threshold (10)")
+    parser.add_argument("--seed", type=int, default=0, metavar="N",
+                        help="seed of COLMAP's random sampling: the same photos and settings give "
+                             "the same model (default 0; -1: a new seed each run)")
     parser.add_argument("--parallel", default="auto", choices=("auto", "local", "dask"),
                         help="where copies, features and matching run: local (this process), "
                              "dask (batches as Dask tasks), auto (default: dask with --scheduler, "

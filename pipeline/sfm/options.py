@@ -38,6 +38,10 @@ class SfmOptions:
     gps_accuracy_m: float = 10.0
     """RANSAC threshold of the GPS alignment: consumer GPS in photos' EXIF is off by metres
     (caliterra's compact camera: ~10 m between consecutive photos)."""
+    random_seed: int = 0
+    """Seed of COLMAP's random sampling (pair verification's RANSAC and the mapper's): the
+    same photos and settings give the same model on every run (COLMAP's -1: a new seed from
+    the clock each run; 12 small photos then registered 12 on one run and 3 on another)."""
     num_threads: int = -1
     """Threads of every COLMAP step (-1: all cores; on Dask, each task's share of its host's
     cores)."""
@@ -74,6 +78,9 @@ class SfmOptions:
             raise ValueError(f"sfm gps_accuracy_m must be > 0, got {self.gps_accuracy_m}")
         if self.parallel not in ("auto", "local", "dask"):
             raise ValueError(f"sfm parallel must be auto, local or dask, got {self.parallel!r}")
+        if self.random_seed < -1:
+            raise ValueError(f"sfm random_seed must be >= 0 (or -1: from the clock), got "
+                             f"{self.random_seed}")
         for name in ("feature_batch_photos", "match_batch_pairs"):
             if getattr(self, name) < 1:
                 raise ValueError(f"sfm {name} must be >= 1, got {getattr(self, name)}")

@@ -38,7 +38,7 @@ from pipeline.io.atomic import atomic_path, temporary_name
 from pipeline.pycolmap_import import pycolmap
 from pipeline.sfm.photos import Photo, PhotoFolder, camera_groups
 from pipeline.sfm.steps import (extract_group, matching_options, names_with_keypoints,
-                                pairing_options, write_copy)
+                                pairing_options, verification_options, write_copy)
 from pipeline.sfm.workspace import DATABASE_FILE, IMAGES_DIR
 
 log = logging.getLogger("d2hc.sfm")
@@ -168,7 +168,9 @@ def match_task(batch: MatchBatch, workspace: str, options) -> str:
             pairing = pycolmap.ImportedPairingOptions()
             pairing.match_list_path = pairs_file
             pycolmap.match_image_pairs(tmp, matching_options=matching_options(threads),
-                                       pairing_options=pairing, device=pycolmap.Device.cpu)
+                                       pairing_options=pairing,
+                                       verification_options=verification_options(options),
+                                       device=pycolmap.Device.cpu)
         finally:
             pairs_file.unlink(missing_ok=True)
         db = pycolmap.Database.open(str(tmp))

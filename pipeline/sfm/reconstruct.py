@@ -89,10 +89,12 @@ def map_models(workspace: Path, options: SfmOptions) -> dict[int, "pycolmap.Reco
     out.mkdir(parents=True)
     if options.mapper == "global":
         glob = pycolmap.GlobalPipelineOptions()
+        glob.random_seed = options.random_seed
         return pycolmap.global_mapping(workspace / DATABASE_FILE, workspace / IMAGES_DIR, out,
                                        options=glob)
     incremental = pycolmap.IncrementalPipelineOptions()
     incremental.num_threads = options.num_threads
+    incremental.random_seed = options.random_seed
     return pycolmap.incremental_mapping(workspace / DATABASE_FILE, workspace / IMAGES_DIR, out,
                                         options=incremental)
 

@@ -100,6 +100,13 @@ def matching_options(num_threads: int) -> "pycolmap.FeatureMatchingOptions":
     return matching
 
 
+def verification_options(options: SfmOptions) -> "pycolmap.TwoViewGeometryOptions":
+    """COLMAP's two-view verification settings of ``d2hc sfm``: its defaults, seeded."""
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.ransac.random_seed = options.random_seed
+    return verification
+
+
 def pairing_options(matcher: str, options: SfmOptions):
     """The pairing settings of ``matcher`` (exhaustive, spatial or sequential)."""
     if matcher == "exhaustive":
@@ -115,7 +122,8 @@ def match(workspace: Path, matcher: str, options: SfmOptions) -> None:
     """Match and verify image pairs (COLMAP skips the pairs it has already matched)."""
     database = workspace / DATABASE_FILE
     common = dict(matching_options=matching_options(options.num_threads),
-                  pairing_options=pairing_options(matcher, options), device=pycolmap.Device.cpu)
+                  pairing_options=pairing_options(matcher, options),
+                  verification_options=verification_options(options), device=pycolmap.Device.cpu)
     run = {"exhaustive": pycolmap.match_exhaustive, "spatial": pycolmap.match_spatial,
            "sequential": pycolmap.match_sequential}[matcher]
     run(database, **common)

@@ -55,8 +55,8 @@ def test_every_photo_registers_in_the_photos_utm_zone(survey):
     r = result.georeference["gps_residuals"]
     # this 2014 compact camera's GPS jumps 5-25 m between photos 10 m apart along a straight
     # line, and its altitude climbs 20 m while the model's flight stays level: measured
-    # 10.7 m horizontal RMS (CE90 19.5 m)
-    assert r["num"] == 12 and r["rms_horizontal_m"] < 15.0 and r["ce90_m"] < 25.0
+    # 8.5 m horizontal RMS (CE90 11.8 m; 10.7 m and 19.5 m with a fit to RANSAC inliers only)
+    assert r["num"] == 12 and r["rms_horizontal_m"] < 10.0 and r["ce90_m"] < 15.0
 
 
 def test_a_rerun_reuses_the_workspace(survey):

@@ -122,6 +122,32 @@ def test_the_ground_similarity_recovers_a_known_one_despite_altitude_drift():
     assert r["rms_horizontal_m"] < 1e-6 and r["ce90_m"] < 1e-6
 
 
+def test_the_ground_similarity_moves_smoothly_with_the_model_under_noisy_gps():
+    """12 cameras on a line with consumer GPS (10 m noise against a 10 m threshold, as the
+    caliterra photos have): models that differ by 8 cm on the ground (as two runs of COLMAP's
+    threads may) are placed within a metre of each other, and the fit does no worse over all
+    cameras than least squares. A fit to the hard RANSAC inliers alone moved these cameras by
+    11 m (it picked other inliers for some of the models), and its RMS was 15.4 m against
+    least squares' 13.5 m (this one 13.7 m)."""
+    rng = np.random.default_rng(15)
+    truth = np.stack([np.arange(12) * 9.0, np.zeros(12), np.full(12, 120.0)], axis=1)
+    gps = truth + np.r_[rng.normal(0, 10.0, (12, 2)).T, [np.zeros(12)]].T
+    model = truth / 8.0
+    up = np.array([0.0, 0.0, 1.0])
+    fits = []
+    for k in range(20):
+        jitter = np.random.default_rng(100 + k).normal(0, 0.01, model.shape)
+        scale, R, t, _ = fit_ground_similarity(model + jitter, up, gps, threshold_m=10.0)
+        fits.append(scale * (model + jitter) @ R.T + t)
+    assert np.ptp(np.stack(fits), axis=0).max() < 1.0
+    rms = position_residuals(fits[0], gps)["rms_horizontal_m"]
+    m = model[:, 0] + 1j * model[:, 1]
+    g = gps[:, 0] + 1j * gps[:, 1]
+    a = np.vdot(m - m.mean(), g - g.mean()) / np.vdot(m - m.mean(), m - m.mean())
+    least_squares = np.sqrt(np.mean(np.abs(g - g.mean() - a * (m - m.mean())) ** 2))
+    assert rms < 1.05 * least_squares
+
+
 def _pattern(tilt_deg: float, climb: int = 6):
     """A level lawnmower block (4 lines of 8 centres, 80 x 60 m at 100 m) after a ``climb``-photo
     climb from 40 m, in a model frame turned away from the world (true up = R^T z); the camera
