@@ -57,7 +57,7 @@ SAMPLE = 500
 """Views the per-view ("before") reads are timed on; scaled to all views."""
 RECENT_SHARE = 0.02
 """Share of the views marked within ``cluster.verify_recent_s`` of the last marker in the
-"recent" verify: a 10,000-view run at 1 view/s (fast tasks) marks 120 in the default 120 s."""
+"recent" verify: a 10,000-view run at 1 view/s (fast tasks) marks 120 in 120 s."""
 
 
 def fill_store(store, scene) -> None:
@@ -130,7 +130,10 @@ def measure(views: int, work: Path, workers: int) -> dict:
     for mode in ("all", "recent"):
         if mode == "recent":
             age_markers(out, views)
-        cluster_section = dataclasses.replace(config.cluster, verify_read_back=mode)
+        # recent: as after a restart of a host whose kernel writes back within 90 s (the
+        # default window of cluster.verify_recent_s: auto is 0 where the host did not restart)
+        cluster_section = dataclasses.replace(config.cluster, verify_read_back=mode,
+                                              verify_recent_s=120.0)
         ctx = dataclasses.replace(prepared.ctx, config=dataclasses.replace(
             prepared.ctx.config, cluster=cluster_section))
         run = PlanContext(prepared.store, prepared.scene, ctx, token=run_token())

@@ -263,9 +263,12 @@ cluster:
   # marker, the only ones a machine crash can leave unwritten, are read and checksummed) or
   # all (every done view is read back: after a disk fault).
   verify_read_back: recent
-  # The window of recent, seconds before the run's last done marker (Linux writes dirty
-  # pages back within 30 s; network file systems may hold them longer).
-  verify_recent_s: 120.0
+  # The window of recent, seconds before the run's last done marker; auto: what a crash can
+  # have cost the run folder: 0 where this host has not restarted since the last marker (a
+  # killed process loses nothing it wrote) or on object storage, the kernel's writeback
+  # delay (vm.dirty_expire_centisecs + vm.dirty_writeback_centisecs) + 30 s where it has,
+  # 120 s on a network file system.
+  verify_recent_s: auto
   # Memory (MB) a dsm or ortho mosaic task works in: the DSM, hillshade, orthophoto and
   # coverage are written window by window within it, however large the raster (plus one
   # decoded tile block; bench/mosaic_memory.py measures it).

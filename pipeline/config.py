@@ -399,9 +399,12 @@ class ClusterSection:
     listing and must be non-empty; only the views marked done within ``verify_recent_s`` of
     the run's last marker, the only ones a machine crash can have left unwritten, are read
     and checksummed) or all (every done view is read back: after a disk fault)."""
-    verify_recent_s: float = 120.0
-    """The window of ``verify_read_back: recent``, seconds before the run's last done marker
-    (Linux writes dirty pages back within 30 s; network file systems may hold them longer)."""
+    verify_recent_s: float | Literal["auto"] = "auto"
+    """The window of ``verify_read_back: recent``, seconds before the run's last done marker;
+    auto: what a crash can have cost the run folder (``pipeline.writeback``): 0 where this
+    host has not restarted since the last marker (a killed process loses nothing it wrote) or
+    on object storage, the kernel's writeback delay + 30 s where it has, 120 s on a network
+    file system."""
     mosaic_memory_mb: int = 512
     """Memory (MB) a dsm or ortho mosaic task works in: it writes the rasters window by window
     within it, however large they are (plus one decoded tile block)."""
@@ -423,8 +426,10 @@ class ClusterSection:
         if self.verify_read_back not in ("recent", "all"):
             raise ValueError(f"cluster.verify_read_back must be recent or all, got "
                              f"{self.verify_read_back!r}")
-        if not self.verify_recent_s >= 0:
-            raise ValueError(f"cluster.verify_recent_s must be >= 0, got {self.verify_recent_s}")
+        if self.verify_recent_s != "auto" and not (
+                isinstance(self.verify_recent_s, (int, float)) and self.verify_recent_s >= 0):
+            raise ValueError(f"cluster.verify_recent_s must be auto or seconds >= 0, got "
+                             f"{self.verify_recent_s!r}")
         if self.mosaic_memory_mb < 16:
             raise ValueError(f"cluster.mosaic_memory_mb must be >= 16, got {self.mosaic_memory_mb}")
         if (self.adapt_min is None) != (self.adapt_max is None):

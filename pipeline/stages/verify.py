@@ -14,10 +14,11 @@ Two checks (``cluster.verify_read_back``):
 Why ``recent`` suffices against interruptions: chunks and markers are renamed (or uploaded)
 into place whole, and a marker only after its chunks, so a killed process or worker leaves
 no marker over a partial chunk. What a machine crash (power, kernel) can lose is what the
-operating system had not yet written back: files renamed in the last seconds before it
-(Linux writes dirty pages back within 30 s), left empty or partly written. Those lie within
-the window before the last marker, since nothing marked was written after it. A chunk
-damaged later (a bad disk, a stray edit) is only caught by ``all``.
+operating system had not yet written back: files renamed in the last seconds or minutes before
+it, left empty or partly written. Those lie within the window before the last marker, since
+nothing marked was written after it; ``verify_recent_s: auto`` takes that window from the host
+(``pipeline.writeback``: none where it has not restarted since, the kernel's writeback delay
+where it has). A chunk damaged later (a bad disk, a stray edit) is only caught by ``all``.
 
 A read-back task checks each chunk's crc32c checksum on its bytes (``RunStore.chunk_intact``),
 which is what reading it checks, without decompressing it.
@@ -33,6 +34,7 @@ import numpy as np
 
 from pipeline.stages.records import PlanContext, RunContext, Task, TaskReport, batches, task_key
 from pipeline.stages.worker import task_report
+from pipeline.writeback import lost_write_window
 
 log = logging.getLogger("d2hc.run")
 
@@ -85,20 +87,22 @@ def verify_task(ctx: RunContext, stage: str, views: tuple[int, ...], *after) -> 
                        computed=ok, failed=damaged)
 
 
-def check_by_listing(store, stage: str, read_back: str = "recent", recent_s: float = 120.0,
+def check_by_listing(store, stage: str, read_back: str = "recent",
+                     recent_s: float | str = "auto",
                      done_times: Callable[[str], dict] | None = None
-                     ) -> tuple[list[int], list[int]]:
-    """(views to read back, views lost) of the views ``stage`` has marked done, from listings
-    only (the module docstring says why). Lost views (a chunk missing or empty) are forgotten
-    here; the others are read back when ``read_back`` is all, or when their marker is within
-    ``recent_s`` of the run's newest one (any stage's), or has no time. ``done_times(stage)``
+                     ) -> tuple[list[int], list[int], str]:
+    """(views to read back, views lost, what was read back and why) of the views ``stage`` has
+    marked done, from listings only (the module docstring says why). Lost views (a chunk
+    missing or empty) are forgotten here; the others are read back when ``read_back`` is all,
+    or when their marker is within ``recent_s`` of the run's newest one (any stage's), or has
+    no time; ``recent_s`` auto: ``pipeline.writeback.lost_write_window``. ``done_times(stage)``
     lists a stage's markers (default ``store.done_times``; the driver's lists each stage once
     for all the view stages it checks); the other stages' are listed only under recent."""
     done_times = done_times or store.done_times
     times = done_times(stage)
     views = sorted(times)
     if not views:
-        return [], []
+        return [], [], "nothing marked done"
     ok = np.ones(len(views), dtype=bool)
     for spec in (a for a in store.registry.arrays if a.stage == stage):
         ok &= store.chunk_sizes(spec.name, views) > 0
@@ -107,26 +111,29 @@ def check_by_listing(store, stage: str, read_back: str = "recent", recent_s: flo
         store.forget(stage, v)
     kept = [v for v, good in zip(views, ok) if good]
     if read_back == "all":
-        return kept, lost
+        return kept, lost, "all"
     marked = [times] + [done_times(name) for name in store.registry.names if name != stage]
     last = max((t for ts in marked for t in ts.values() if t is not None), default=None)
+    if recent_s == "auto":
+        window = lost_write_window(store.location, last)
+        recent_s, why = window.seconds, window.reason
+    else:
+        why = "cluster.verify_recent_s"
     since = None if last is None else last - recent_s
     recent = [v for v in kept if since is None or times[v] is None or times[v] >= since]
-    return recent, lost
+    return recent, lost, f"marked done within {recent_s:g} s of the last one: {why}"
 
 
 def verify_views(run: PlanContext, stage: str) -> list[Task]:
     """On a resume, ``check_by_listing`` (views lost are forgotten and logged), then tasks
     reading back the chunks of the views it names (``views_per_task`` a task)."""
     cluster = run.ctx.config.cluster
-    views, lost = check_by_listing(run.store, stage, cluster.verify_read_back,
-                                   cluster.verify_recent_s, run.done_times)
+    views, lost, why = check_by_listing(run.store, stage, cluster.verify_read_back,
+                                        cluster.verify_recent_s, run.done_times)
     if lost:
         log.warning("%s: %d views marked done have a missing or empty chunk and are redone: %s",
                     stage, len(lost), lost[:20])
-    log.info("%s: %d views read back (%s)", stage, len(views),
-             "all" if cluster.verify_read_back == "all" else
-             f"marked done within {cluster.verify_recent_s:g} s of the last one")
+    log.info("%s: %d views read back (%s)", stage, len(views), why)
     _, height, width = run.store.shape
     return [Task(task_key(f"verify_{stage}", b[0], run.token), f"verify_{stage}", b,
                  verify_task, (run.ctx, stage, b))

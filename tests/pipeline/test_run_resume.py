@@ -71,6 +71,12 @@ def test_rerun_after_sigkill_redoes_only_unfinished_views(run_scene, reference_r
     infer = [r for r in summary.reports if r.stage == "infer"]
     redone = sorted(v for r in infer for v in r.computed)
     assert redone == sorted(set(range(8)) - {int(n[:6]) for n in before})
+    # a killed process loses nothing it wrote (the host did not restart): only the views of
+    # the newest marker were read back
+    newest = max(mtime for _, mtime in before.values())
+    read_back = {v for r in summary.reports if r.stage == "verify_infer"
+                 for v in (*r.computed, *r.failed)}
+    assert read_back <= {int(n[:6]) for n, (_, mtime) in before.items() if mtime == newest}
     # and the outputs are those of an undisturbed run
     reference, _ = reference_run
     expected, got = store_arrays(reference), store_arrays(out)
@@ -136,8 +142,10 @@ def _flip_a_byte(path) -> None:
 
 def test_a_resume_lists_every_done_view_and_reads_back_only_the_recent_ones(run_scene,
                                                                            reference_run,
-                                                                           finished_copy):
+                                                                           finished_copy,
+                                                                           monkeypatch):
     out = finished_copy
+    monkeypatch.setattr("pipeline.writeback.boot_time", lambda *_: time.time())   # a restart
     store = RunStore.open(out, REGISTRY)
     _age(out, 3600)
     # view 7 was the last inferred before a machine crash; views 1 and 3 lost a chunk
