@@ -27,22 +27,25 @@ _PATH_ERRORS = (FileNotFoundError, NotADirectoryError, IsADirectoryError, Permis
                 FileExistsError)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The full argument parser, with one sub-parser per command module."""
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The argument parser, with one sub-parser per command module (``only``: that command's
+    alone, so that ``d2hc sfm`` does not import what ``d2hc run`` needs: 4 s of torch and
+    Dask before every command)."""
     parser = argparse.ArgumentParser(
         prog="d2hc", description="Dense aerial reconstruction with D2HC-RMVSNet, tiled on Dask.")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     parser.add_argument("--debug", action="store_true",
                         help="print the traceback of an error (and debug logging)")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for name in COMMANDS:
+    for name in (only,) if only in COMMANDS else COMMANDS:
         importlib.import_module(f"pipeline.commands.{name}").register(sub)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     """Parse ``argv`` and run the chosen command; returns the process exit status."""
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = build_parser(_command_in(argv)).parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose or args.debug else logging.INFO,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s", datefmt="%H:%M:%S")
     try:
@@ -58,6 +61,11 @@ def main(argv: list[str] | None = None) -> int:
         if not args.debug:
             print(f"d2hc {args.command}: (run with --debug for the traceback)", file=sys.stderr)
         return EXIT_CRASH
+
+
+def _command_in(argv: list[str]) -> str | None:
+    """The command ``argv`` names (its first word that is not an option), None before one."""
+    return next((word for word in argv if not word.startswith("-")), None)
 
 
 def _report(args: argparse.Namespace, kind: str, message) -> None:

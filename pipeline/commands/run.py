@@ -17,8 +17,10 @@ import os
 import signal
 import sys
 
+from pipeline.commands import positive_int
 from pipeline.run_location import join
-from pipeline.runner.driver import EXIT_INCOMPLETE, RunSummary, run_pipeline
+from pipeline.run_status import EXIT_INCOMPLETE
+from pipeline.runner.driver import RunSummary, run_pipeline
 from pipeline.runner.execute import Terminated
 from pipeline.stages.registry import REGISTRY
 
@@ -39,20 +41,6 @@ def parse_adapt(text: str) -> tuple[int, int]:
     if not 0 <= low <= high or high < 1:
         raise argparse.ArgumentTypeError(f"--adapt needs 0 <= MIN <= MAX and MAX >= 1, got {text!r}")
     return low, high
-
-
-def positive_int(flag: str):
-    """argparse type: an integer >= 1 for ``flag``."""
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{flag} expects a whole number, got {text!r}")
-        if value < 1:
-            raise argparse.ArgumentTypeError(
-                f"{flag} must be >= 1, got {value} (leave {flag} out to size it to the machine)")
-        return value
-    return parse
 
 
 def cluster_overrides(args: argparse.Namespace) -> list[str]:

@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from pipeline.commands.run import positive_int
+from pipeline.commands import positive_int
 
 
 def format_result(result) -> str:
@@ -92,6 +92,7 @@ def run(args: argparse.Namespace) -> int:
                                               else args.refine_camera_model),
                          refine_principal_point=not args.no_refine_principal_point,
                          gps_accuracy_m=args.gps_accuracy, random_seed=args.seed,
+                         num_threads=args.threads,
                          exhaustive_max_photos=args.exhaustive_max, parallel=parallel)
     result = run_sfm(args.photos, args.workspace, options,
                      progress=not args.no_progress and sys.stderr.isatty(), cluster=cluster,
@@ -127,8 +128,11 @@ def register(subparsers) -> None:
     parser.add_argument("--gps-accuracy", type=float, default=10.0, metavar="M",
                         help="GPS accuracy in metres: the alignment's RANSAC threshold (10)")
     parser.add_argument("--seed", type=int, default=0, metavar="N",
-                        help="seed of COLMAP's random sampling: the same photos and settings give "
-                             "the same model (default 0; -1: a new seed each run)")
+                        help="seed of COLMAP's random sampling (default 0; -1: a new seed each "
+                             "run); with --threads 1 a rerun gives the same model bit for bit")
+    parser.add_argument("--threads", type=int, default=-1, metavar="N",
+                        help="threads of every COLMAP step (default -1: all cores; on Dask each "
+                             "task's share of its host)")
     parser.add_argument("--parallel", default="auto", choices=("auto", "local", "dask"),
                         help="where copies, features and matching run: local (this process), "
                              "dask (batches as Dask tasks), auto (default: dask with --scheduler, "

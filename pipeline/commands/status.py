@@ -9,11 +9,10 @@ from __future__ import annotations
 
 import argparse
 
-from pipeline.runner.driver import EXIT_COMPLETE, EXIT_INCOMPLETE
+from pipeline.run_status import EXIT_COMPLETE, EXIT_INCOMPLETE, format_status, run_status
 
 
 def run(args: argparse.Namespace) -> int:
-    from pipeline.run_status import format_status, run_status
     from pipeline.stages.registry import REGISTRY
 
     status = run_status(args.out, REGISTRY)

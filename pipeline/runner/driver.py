@@ -44,7 +44,7 @@ from pipeline.georef import check_scene_in_crs
 from pipeline.run_folder import (CONFIG_FILE, RUN_STATE_FILE, TASK_LOG_FILE, driver_alive,
                                  read_run_state, read_tile_plan, work_folder)
 from pipeline.run_location import RunLocation, run_location
-from pipeline.run_status import stage_totals
+from pipeline.run_status import EXIT_COMPLETE, EXIT_INCOMPLETE, stage_totals
 from pipeline.runner import cluster as clusters
 from pipeline.runner.execute import (DependencyFailed, Outcome, Progress, SchedulerLost,
                                      run_in_process, run_on_dask)
@@ -62,8 +62,6 @@ from tiling import ProductFrame, crs_ground_frame, ground_frame_from_cameras
 
 log = logging.getLogger("d2hc.run")
 
-# Exit statuses of ``d2hc run`` (also in the command's help).
-EXIT_COMPLETE, EXIT_CRASHED, EXIT_USAGE, EXIT_INCOMPLETE = 0, 1, 2, 3
 
 
 @dataclass(frozen=True)

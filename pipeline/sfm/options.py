@@ -39,9 +39,11 @@ class SfmOptions:
     """RANSAC threshold of the GPS alignment: consumer GPS in photos' EXIF is off by metres
     (caliterra's compact camera: ~10 m between consecutive photos)."""
     random_seed: int = 0
-    """Seed of COLMAP's random sampling (pair verification's RANSAC and the mapper's): the
-    same photos and settings give the same model on every run (COLMAP's -1: a new seed from
-    the clock each run; 12 small photos then registered 12 on one run and 3 on another)."""
+    """Seed of COLMAP's random sampling (pair verification's RANSAC and the mapper's); -1, as
+    COLMAP's own default: a new seed from the clock each run (12 small photos then registered
+    12 on one run and 3 on another). Seeded, a run with ``num_threads`` 1 gives the same model
+    bit for bit every time; with more threads COLMAP's threads sum in varying order (camera
+    centres of the 12 test photos within 2 mm, once 0.5 m, of each other)."""
     num_threads: int = -1
     """Threads of every COLMAP step (-1: all cores; on Dask, each task's share of its host's
     cores)."""
