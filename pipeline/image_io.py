@@ -27,9 +27,51 @@ from pipeline.io.pfm import read_pfm
 from pipeline.scene import ImageTransform, View
 
 
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_JPEG_FRAMES = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
+"""JPEG start-of-frame markers (baseline, progressive, lossless...; not DHT, JPG, DAC)."""
+
+
+def _header_size(f) -> tuple[int, int] | None:
+    """(width, height) from a PNG's IHDR or a JPEG's start-of-frame segment, read from the open
+    binary file ``f``; None for anything else or a header that does not parse (PIL then
+    reads it: 0.2 ms a file against a few microseconds here, 2 s of reading a 10,000-view
+    scene)."""
+    head = f.read(24)
+    if head[:8] == _PNG_SIGNATURE and head[12:16] == b"IHDR":
+        return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+    if head[:2] != b"\xff\xd8":
+        return None
+    at = 2
+    while True:   # marker segments: FF, the marker, a 2-byte length that counts itself
+        f.seek(at)
+        segment = f.read(9)
+        if len(segment) < 4 or segment[0] != 0xFF:
+            return None
+        marker, length = segment[1], int.from_bytes(segment[2:4], "big")
+        if marker in _JPEG_FRAMES:
+            if len(segment) < 9:
+                return None
+            return int.from_bytes(segment[7:9], "big"), int.from_bytes(segment[5:7], "big")
+        if marker == 0xFF:   # fill byte
+            at += 1
+            continue
+        if marker == 0x01 or 0xD0 <= marker <= 0xD7:   # markers without a length
+            at += 2
+            continue
+        if length < 2 or marker in (0xD9, 0xDA):   # end of image, or scan data before a frame
+            return None
+        at += 2 + length
+
+
 def image_size(path: str | os.PathLike) -> tuple[int, int]:
-    """(width, height) of an image file from its header (no decoding)."""
+    """(width, height) of an image file from its header (no decoding): PNG and JPEG headers
+    are read here, other formats by PIL."""
     try:
+        with open(path, "rb") as f:
+            size = _header_size(f)
+        if size is not None and size[0] > 0 and size[1] > 0:
+            return size
         with Image.open(path) as img:
             return img.size
     except (OSError, ValueError) as exc:

@@ -59,9 +59,9 @@ def read_cam_file(path: str | os.PathLike) -> MVSNetCam:
             raise ValueError(f"{path}: field '{field}' must be {rows} lines of {cols} numbers") from exc
         if out.shape != (rows, cols):
             raise ValueError(f"{path}: field '{field}' must be {rows}x{cols}, got {out.shape}")
-        bad = np.argwhere(~np.isfinite(out))
-        if len(bad):
-            r, c = bad[0]
+        finite = np.isfinite(out)
+        if not finite.all():
+            r, c = np.argwhere(~finite)[0]
             raise ValueError(f"{path} line {start + r + 1}: field '{field}' holds {out[r, c]}; "
                              "expected finite numbers")
         return out
@@ -91,6 +91,12 @@ def read_cam_file(path: str | os.PathLike) -> MVSNetCam:
     return MVSNetCam(cam_from_world, K, depth_min, interval, depth_num, depth_max)
 
 
+def _close(row: np.ndarray, expected: tuple[float, ...]) -> bool:
+    """``np.allclose(row, expected)`` (its tolerances) on a few numbers, without its cost
+    (it was a third of reading a cam file: 10,000 views read in seconds)."""
+    return all(abs(a - b) <= 1e-8 + 1e-5 * abs(b) for a, b in zip(row.tolist(), expected))
+
+
 def check_camera(K: np.ndarray, cam_from_world: np.ndarray, where: str,
                  extrinsic_line: int | None = None, intrinsic_line: int | None = None) -> None:
     """ValueError naming ``where`` (and the line) unless K is a pinhole intrinsic matrix with
@@ -98,7 +104,7 @@ def check_camera(K: np.ndarray, cam_from_world: np.ndarray, where: str,
     0 0 0 1). Finite values are assumed (checked by the readers)."""
     ext = f"{where} line {extrinsic_line}" if extrinsic_line else where
     intr = f"{where} line {intrinsic_line}" if intrinsic_line else where
-    if not np.allclose(cam_from_world[3], [0, 0, 0, 1]):
+    if not _close(cam_from_world[3], (0.0, 0.0, 0.0, 1.0)):
         raise ValueError(f"{ext}: extrinsic's last row is {cam_from_world[3].tolist()}; expected "
                          "0 0 0 1 (a 4x4 world-to-camera transform)")
     R = cam_from_world[:3, :3]
@@ -111,7 +117,7 @@ def check_camera(K: np.ndarray, cam_from_world: np.ndarray, where: str,
     if not (fx > 0 and fy > 0):
         raise ValueError(f"{intr}: intrinsic's focal lengths are fx = {fx:g}, fy = {fy:g}; "
                          "expected both > 0 (pixels)")
-    if not np.allclose(K[2], [0, 0, 1]) or K[1, 0] != 0:
+    if not _close(K[2], (0.0, 0.0, 1.0)) or K[1, 0] != 0:
         raise ValueError(f"{intr}: intrinsic's rows are {K.tolist()}; expected "
                          "[[fx, s, cx], [0, fy, cy], [0, 0, 1]]")
 

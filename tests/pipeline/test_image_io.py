@@ -1,10 +1,12 @@
 """Image and ground-truth depth reading: colour order, transforms, errors naming files."""
 
+from pathlib import Path
+
 import cv2
 import numpy as np
 import pytest
 
-from pipeline.image_io import image_size, read_depth_gt, read_image, write_image
+from pipeline.image_io import _header_size, image_size, read_depth_gt, read_image, write_image
 from pipeline.io.pfm import write_pfm
 from pipeline.scene import ImageTransform, View
 
@@ -48,6 +50,40 @@ def test_unreadable_image_names_the_file(tmp_path):
         read_image(_view(path, (8, 6)))
     with pytest.raises(ValueError, match="broken.jpg"):
         image_size(path)
+
+
+def test_image_size_reads_the_header_of_every_kind_of_file_as_pil_does(tmp_path):
+    """PNG and JPEG headers are read without PIL: baseline, progressive, behind a 40 kB EXIF
+    block, with fill bytes before the frame, grey and 16-bit; other formats go to PIL; the
+    12 caliterra test photos too."""
+    from PIL import Image
+
+    rgb = np.random.default_rng(1).integers(0, 255, (37, 53, 3), dtype=np.uint8)
+    image = Image.fromarray(rgb)
+    paths = {}
+    for name, kwargs in {"a.png": {}, "b.jpg": {}, "c.jpg": {"progressive": True},
+                         "d.tif": {}, "e.bmp": {}, "f.webp": {}}.items():
+        paths[name] = tmp_path / name
+        image.save(paths[name], **kwargs)
+    exif = Image.Exif()
+    exif[0x010E] = "x" * 40_000                     # ImageDescription: a long APP1 segment
+    paths["g.jpg"] = tmp_path / "g.jpg"
+    image.save(paths["g.jpg"], exif=exif.tobytes())
+    data = paths["b.jpg"].read_bytes()               # FF FF FF before the first marker after SOI
+    paths["h.jpg"] = tmp_path / "h.jpg"
+    paths["h.jpg"].write_bytes(data[:2] + b"\xff\xff" + data[2:])
+    paths["i.png"] = tmp_path / "i.png"
+    Image.fromarray((rgb[..., 0].astype(np.uint16) * 200)).save(paths["i.png"])
+    paths["j.png"] = tmp_path / "j.png"
+    image.convert("L").save(paths["j.png"])
+    photos = Path(__file__).resolve().parents[1] / "data" / "caliterra" / "photos"
+    paths.update({p.name: p for p in sorted(photos.glob("*.jpg"))})
+    for name, path in paths.items():
+        with Image.open(path) as opened:
+            assert image_size(path) == opened.size, name
+        with open(path, "rb") as f:   # without PIL where it can
+            assert (_header_size(f) is not None) == (path.suffix in (".png", ".jpg")), name
+    assert image_size(paths["a.png"]) == (53, 37)
 
 
 def test_depth_gt_nearest_resize_and_invalid_values(tmp_path):
