@@ -25,7 +25,11 @@ from pipeline.sfm.photos import camera_groups, scan_photos
 from pipeline.sfm.reconstruct import _start_afresh_if_settings_changed, uses_dask
 
 PHOTOS = Path(__file__).resolve().parents[1] / "data" / "caliterra" / "photos"
-OPTIONS = SfmOptions(max_size_px=320, feature_batch_photos=4, match_batch_pairs=20)
+# one COLMAP thread everywhere: seeded, both paths are then deterministic (with the local path
+# on all cores COLMAP's threads order its sums differently run to run, and before the seed one
+# such run registered 3 of the 12 photos)
+OPTIONS = SfmOptions(max_size_px=320, feature_batch_photos=4, match_batch_pairs=20,
+                     num_threads=1)
 BROKEN = "IMG_9386.jpg"
 
 
