@@ -265,3 +265,62 @@ def fit_ground_similarity(centres_model: np.ndarray, up_model: np.ndarray, gps: 
     t = np.array([b.real, b.imag, np.median(g[fitted, 2] - moved[fitted, 2])])
     inliers = np.abs(gg - (a * m + b)) <= threshold_m
     return scale, R, t, inliers
+
+
+GPS_LAG_MAX_S = 5.0
+"""The largest lag of the GPS fixes behind the shutter that ``estimate_gps_lag`` looks for."""
+GPS_LAG_STEP_S = 0.25
+"""Its step (seconds)."""
+GPS_LAG_MIN_GAIN = 0.2
+"""A lag is taken only when it lowers the fit's Huber cost by this share of the cost without
+one: one more free parameter lowers it a little on any survey."""
+GPS_LAG_MIN_PHOTOS = 8
+"""Fewest located photos with capture times a lag is estimated from."""
+
+
+def track_at(times_s: np.ndarray, positions: np.ndarray, at_s: np.ndarray) -> np.ndarray:
+    """(M, 3) the track through ``positions`` (N, 3) at ``times_s`` (N,), read at ``at_s``
+    (M,): linear between positions (those of one time averaged), extended along its first and
+    last segments beyond its ends."""
+    track_t, index = np.unique(np.asarray(times_s, np.float64), return_inverse=True)
+    track = np.zeros((len(track_t), 3))
+    np.add.at(track, index, np.asarray(positions, np.float64))
+    track /= np.bincount(index, minlength=len(track_t))[:, None]
+    at = np.asarray(at_s, np.float64)
+    out = np.stack([np.interp(at, track_t, track[:, k]) for k in range(3)], axis=1)
+    if len(track_t) >= 2:
+        for beyond, end, inner in ((at < track_t[0], 0, 1), (at > track_t[-1], -1, -2)):
+            velocity = (track[end] - track[inner]) / (track_t[end] - track_t[inner])
+            out[beyond] = track[end] + (at[beyond] - track_t[end])[:, None] * velocity
+    return out
+
+
+def _huber_cost(r: np.ndarray, delta: float) -> float:
+    return float(np.where(r <= delta, 0.5 * r ** 2, delta * (r - 0.5 * delta)).sum())
+
+
+def estimate_gps_lag(centres_model: np.ndarray, up_model: np.ndarray, gps: np.ndarray,
+                     times_s: np.ndarray, threshold_m: float) -> tuple[float, float, float]:
+    """How long the GPS fixes lag the shutter: (lag s, the fit's Huber cost without a lag, with
+    it). A camera that stores the last fix it had (caliterra's 2014 compact: about 1.5 of its
+    2 s photo intervals) records each photo where the camera was a moment before. Each lag,
+    every ``GPS_LAG_STEP_S`` within +-``GPS_LAG_MAX_S``, is scored by the ground similarity
+    (``fit_ground_similarity``) from the model's own track read that long before each photo
+    (``track_at``: the SfM centres are precise, so reading them between photos does not
+    average the GPS noise away, as reading the GPS track would) to the fixes as recorded. The
+    best is kept only where it lowers the cost by ``GPS_LAG_MIN_GAIN`` (0 otherwise). Shapes
+    as ``fit_ground_similarity``, ``times_s`` (N,)."""
+    centres, times = np.asarray(centres_model, np.float64), np.asarray(times_s, np.float64)
+    lags = np.arange(-GPS_LAG_MAX_S, GPS_LAG_MAX_S + GPS_LAG_STEP_S / 2, GPS_LAG_STEP_S)
+    lags[np.argmin(np.abs(lags))] = 0.0
+    costs = []
+    for lag in lags:
+        where = track_at(times, centres, times - lag)
+        scale, R, t, _ = fit_ground_similarity(where, up_model, gps, threshold_m)
+        r = np.hypot(*(scale * where @ R.T + t - gps)[:, :2].T)
+        costs.append(_huber_cost(r, threshold_m))
+    costs = np.array(costs)
+    none, best = float(costs[lags == 0.0][0]), int(np.argmin(costs))
+    if costs[best] <= (1.0 - GPS_LAG_MIN_GAIN) * none:
+        return float(lags[best]), none, float(costs[best])
+    return 0.0, none, none

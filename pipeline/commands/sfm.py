@@ -37,6 +37,9 @@ def format_result(result) -> str:
                      f"camera centres vs GPS RMS {r['rms_horizontal_m']:.2f} m horizontal, "
                      f"{r['rms_vertical_m']:.2f} m vertical, CE90 {r['ce90_m']:.2f} m, LE90 "
                      f"{r['le90_m']:.2f} m ({r['num']} photos)")
+        if georef.get("gps_lag_s"):
+            lines.append(f"  the GPS fixes lag the shutter by {georef['gps_lag_s']:.2f} s: each "
+                         "is fitted to where the camera was when the fix was taken")
     for name, why in sorted({**result.skipped, **result.left_out}.items()):
         lines.append(f"  left out {name}: {why}")
     if result.reused:

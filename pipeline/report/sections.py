@@ -464,7 +464,8 @@ def sfm_section(run: RunFolder, images: Images) -> Markup:
         rows += [("CRS", f"{georef['crs']} (model + {georef['offset_m']})"),
                  ("GPS residual, horizontal RMS (m)", r["rms_horizontal_m"]),
                  ("GPS residual, vertical RMS (m)", r["rms_vertical_m"]),
-                 ("CE90 / LE90 (m)", f"{r['ce90_m']:.2f} / {r['le90_m']:.2f}")]
+                 ("CE90 / LE90 (m)", f"{r['ce90_m']:.2f} / {r['le90_m']:.2f}"),
+                 ("GPS fixes' lag behind the shutter (s)", georef.get("gps_lag_s", 0.0))]
     else:
         rows.append(("CRS", "none: the model is in its own frame (no GPS)"))
     body = table(None, rows)

@@ -41,6 +41,9 @@ class Photo:
     lat_deg: float | None = None
     lon_deg: float | None = None
     alt_m: float | None = None
+    taken_s: float | None = None
+    """When it was taken (EXIF DateTimeOriginal and SubSecTimeOriginal), seconds from an epoch of
+    the camera's clock: only differences between photos mean anything."""
 
     @property
     def name(self) -> str:
@@ -101,6 +104,20 @@ def _degrees(dms, ref) -> float | None:
     return -value if str(ref).upper() in ("S", "W") else value
 
 
+def _taken_s(stamp, subsec) -> float | None:
+    """EXIF ``YYYY:MM:DD HH:MM:SS`` (and its fraction ``subsec``, digits) as seconds, None
+    when absent or malformed."""
+    import calendar
+    import time
+
+    try:
+        seconds = calendar.timegm(time.strptime(_text(stamp), "%Y:%m:%d %H:%M:%S"))
+    except ValueError:
+        return None
+    fraction = _text(subsec)
+    return float(seconds) + (float(f"0.{fraction}") if fraction.isdigit() else 0.0)
+
+
 def _text(value) -> str:
     return str(value).strip().strip("\x00").strip() if value is not None else ""
 
@@ -129,7 +146,9 @@ def read_photo(path: Path) -> Photo:
                  model=_text(exif.get(ExifTags.Base.Model)),
                  focal_mm=float(focal) if focal else None, orientation=orientation,
                  lat_deg=lat, lon_deg=lon,
-                 alt_m=None if alt is None else (-float(alt) if below else float(alt)))
+                 alt_m=None if alt is None else (-float(alt) if below else float(alt)),
+                 taken_s=_taken_s(sub.get(ExifTags.Base.DateTimeOriginal),
+                                  sub.get(ExifTags.Base.SubsecTimeOriginal)))
 
 
 def scan_photos(folder: str | Path) -> PhotoFolder:

@@ -16,8 +16,9 @@ Steps, each skipped on a rerun when its output is complete (``workspace`` names 
    airframe's pitch tilts by a few degrees) turned to +Z, then scale, heading and shift
    fitted robustly to the horizontal GPS positions and the height shift to their altitudes
    (``pipeline.georef.fit_ground_similarity``: a 3D fit to consumer-GPS altitudes tilts small
-   blocks); the residuals are reported (RMS, CE90, LE90). Without GPS the model stays in its
-   own frame.
+   blocks), each fix to where the camera was when it was taken where the fixes lag the
+   shutter (``pipeline.georef.estimate_gps_lag``, from the EXIF capture times); the residuals
+   are reported (RMS, CE90, LE90). Without GPS the model stays in its own frame.
 
 Steps 1-3 run in this process (``pipeline.sfm.steps``) or as Dask tasks per batch
 (``pipeline.sfm.parallel``), as ``SfmOptions.parallel`` says (``uses_dask``).
@@ -39,8 +40,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from pipeline.georef import (fit_ground_similarity, flight_plane_up, kilometre_offset,
-                             lonlat_to_crs, position_residuals, utm_crs)
+from pipeline.georef import (GPS_LAG_MIN_PHOTOS, estimate_gps_lag, fit_ground_similarity,
+                             flight_plane_up, kilometre_offset, lonlat_to_crs,
+                             position_residuals, track_at, utm_crs)
 from pipeline.io.atomic import atomic_folder, write_text_atomic
 from pipeline.pycolmap_import import pycolmap
 from pipeline.sfm.lens import refine_lens
@@ -129,7 +131,9 @@ def georeference(rec: "pycolmap.Reconstruction", photos: PhotoFolder,
         up, up_from = level[0], (f"the flight plane ({int(level[1].sum())} of {len(located)} "
                                  f"cameras; {tilt:.1f} degrees from the mean viewing direction)")
     log.info("georeference: up from %s", up_from)
-    scale, R, t, inliers = fit_ground_similarity(centres, up, gps - offset,
+    at_fixes, lag_s = _where_fixed(centres, up, gps - offset, [p.taken_s for _, p in located],
+                                   options)
+    scale, R, t, inliers = fit_ground_similarity(at_fixes, up, gps - offset,
                                                  options.gps_accuracy_m)
     if inliers.sum() < 3:
         return None, [f"{photos.root}: fewer than 3 camera centres fit the GPS positions within "
@@ -137,19 +141,36 @@ def georeference(rec: "pycolmap.Reconstruction", photos: PhotoFolder,
                       "own frame"]
     rec.transform(pycolmap.Sim3d(scale, pycolmap.Rotation3d(R), t))
     centres = np.array([rec.images[img.image_id].projection_center() for img, _ in located])
-    residuals = position_residuals(centres, gps - offset)
+    fitted = scale * at_fixes @ R.T + t   # where the camera was at each fix (the centres: no lag)
+    residuals = position_residuals(fitted, gps - offset)
     residuals["inliers"] = int(inliers.sum())
     record = {"crs": crs, "offset_m": offset.tolist(), "scale": float(scale), "up_from": up_from,
-              "gps_residuals": residuals,
+              "gps_lag_s": lag_s, "gps_residuals": residuals,
               "positions_m": {img.name: {"camera": c.tolist(), "gps": g.tolist()}
                               for (img, _), c, g in zip(located, centres, gps - offset)},
-              "per_photo_m": {img.name: float(np.hypot(*(c - g)[:2]))
-                              for (img, _), c, g in zip(located, centres, gps - offset)}}
+              "per_photo_m": {img.name: float(np.hypot(*(f - g)[:2]))
+                              for (img, _), f, g in zip(located, fitted, gps - offset)}}
     warnings = []
     if residuals["rms_horizontal_m"] > 2 * options.gps_accuracy_m:
         warnings.append(f"camera centres are {residuals['rms_horizontal_m']:.1f} m RMS from the "
                         "GPS positions (horizontal): check the GPS or the model")
     return record, warnings
+
+
+def _where_fixed(centres: np.ndarray, up: np.ndarray, gps: np.ndarray, taken_s: list,
+                 options: SfmOptions) -> tuple[np.ndarray, float]:
+    """(N, 3) the model's camera track where each GPS fix was taken, and the lag of the fixes
+    behind the shutter (``pipeline.georef.estimate_gps_lag``): ``centres`` and 0 without a
+    capture time for every photo, with fewer than ``GPS_LAG_MIN_PHOTOS``, or without a lag."""
+    if len(gps) < GPS_LAG_MIN_PHOTOS or any(t is None for t in taken_s):
+        return centres, 0.0
+    times = np.asarray(taken_s, np.float64)
+    lag, without, with_lag = estimate_gps_lag(centres, up, gps, times, options.gps_accuracy_m)
+    if lag == 0.0:
+        return centres, 0.0
+    log.info("georeference: the GPS fixes lag the shutter by %.2f s (the fit's cost %.0f -> "
+             "%.0f): each is fitted to where the camera was then", lag, without, with_lag)
+    return track_at(times, centres, times - lag), lag
 
 
 def _left_out(photos: PhotoFolder, models: dict, kept: int) -> dict[str, str]:

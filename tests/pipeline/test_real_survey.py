@@ -54,9 +54,12 @@ def test_every_photo_registers_in_the_photos_utm_zone(survey):
     assert georef.crs == "EPSG:32614" and georef.offset.tolist() == [587000.0, 3338000.0, 0.0]
     r = result.georeference["gps_residuals"]
     # this 2014 compact camera's GPS jumps 5-25 m between photos 10 m apart along a straight
-    # line, and its altitude climbs 20 m while the model's flight stays level: measured
-    # 8.5 m horizontal RMS (CE90 11.8 m; 10.7 m and 19.5 m with a fit to RANSAC inliers only)
-    assert r["num"] == 12 and r["rms_horizontal_m"] < 10.0 and r["ce90_m"] < 15.0
+    # line, and its altitude climbs 20 m while the model's flight stays level; its fixes lag
+    # the shutter (found: 2.5 s here, 2.75 s on the survey's first 40 photos at 1600 px).
+    # Measured 5.5 m horizontal RMS (CE90 7.0 m);
+    # 8.5 m (11.8 m) without the lag, 10.7 m (19.5 m) with a fit to RANSAC inliers only
+    assert r["num"] == 12 and r["rms_horizontal_m"] < 8.0 and r["ce90_m"] < 12.0
+    assert 1.5 <= result.georeference["gps_lag_s"] <= 3.5
 
 
 def test_a_rerun_reuses_the_workspace(survey):

@@ -4,6 +4,8 @@ gets before SfM runs; and the georeferencing numerics on exact cases."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from PIL import Image
@@ -12,6 +14,8 @@ from pipeline.georef import (fit_ground_similarity, kilometre_offset, position_r
                              rotation_to_z, utm_crs)
 from pipeline.sfm.photos import camera_groups, scan_photos
 from pipeline.sfm.reconstruct import write_copies
+
+PHOTOS = Path(__file__).resolve().parents[1] / "data" / "caliterra" / "photos"
 
 
 def _photo(path, size=(64, 48), gps=(30.5, -98.25, 320.0), model="Cam A", focal=4.5,
@@ -202,3 +206,61 @@ def test_copies_and_features_of_other_settings_are_not_reused(tmp_path):
     assert (tmp_path / "database.db").exists()                 # matching settings: kept
     _start_afresh_if_settings_changed(tmp_path, SfmOptions(max_size_px=1600))
     assert not (tmp_path / "database.db").exists()
+
+
+def _lawnmower_flight(lag_s: float, noise_m: float, seed: int = 0):
+    """(model centres, model up, recorded GPS, capture times) of 4 flight lines of 8 photos,
+    one every 2 s at 6 m/s, back and forth, with 8 s turns; the model is the true track / 8 in
+    a turned frame; each photo's GPS fix is where the camera was ``lag_s`` before it (and
+    ``noise_m`` of noise)."""
+    from pipeline.georef import track_at
+
+    times, points, clock = [], [], 0.0
+    for line in range(4):
+        for k in range(8):
+            east = 12.0 * (k if line % 2 == 0 else 7 - k)
+            times.append(clock)
+            points.append((east, 30.0 * line, 100.0))
+            clock += 2.0
+        clock += 8.0
+    times, world = np.array(times), np.array(points)
+    fixes = track_at(times, world, times - lag_s)
+    fixes[:, :2] += np.random.default_rng(seed).normal(0, noise_m, (len(times), 2))
+    R = rotation_to_z(np.array([0.2, -0.1, 1.0]))
+    return (world - world.mean(axis=0)) @ R / 8.0, R.T @ np.array([0.0, 0.0, 1.0]), fixes, times
+
+
+def test_the_track_is_linear_between_positions_and_beyond_its_ends():
+    from pipeline.georef import track_at
+
+    times = np.array([0.0, 2.0, 2.0, 5.0])                   # two positions at one time: averaged
+    points = np.array([[0.0, 0, 0], [2.0, 4, 0], [4.0, 0, 0], [6.0, 6, 3]])
+    got = track_at(times, points, np.array([-1.0, 1.0, 2.0, 3.5, 7.0]))
+    np.testing.assert_allclose(got, [[-1.5, -1, 0], [1.5, 1, 0], [3, 2, 0], [4.5, 4, 1.5],
+                                     [8, 8.667, 5]], atol=1e-3)
+
+
+def test_a_gps_lag_is_found_and_none_is_made_up():
+    """Fixes 2.5 s behind the shutter on a lawnmower flight (lines flown both ways, so a lag
+    is not a shift), with 3 m of GPS noise: the lag comes back within one step and the fit to
+    where the camera was at each fix is within the noise; without a lag none is taken."""
+    from pipeline.georef import GPS_LAG_STEP_S, estimate_gps_lag, track_at
+
+    model, up, fixes, times = _lawnmower_flight(lag_s=2.5, noise_m=3.0)
+    lag, without, with_lag = estimate_gps_lag(model, up, fixes, times, threshold_m=10.0)
+    assert abs(lag - 2.5) <= GPS_LAG_STEP_S and with_lag < 0.5 * without
+    where = track_at(times, model, times - lag)
+    scale, R, t, _ = fit_ground_similarity(where, up, fixes, threshold_m=10.0)
+    assert position_residuals(scale * where @ R.T + t, fixes)["rms_horizontal_m"] < 4.5
+    model, up, fixes, times = _lawnmower_flight(lag_s=0.0, noise_m=3.0, seed=1)
+    assert estimate_gps_lag(model, up, fixes, times, threshold_m=10.0)[0] == 0.0
+
+
+def test_capture_times_come_from_the_exif():
+    """The caliterra photos' DateTimeOriginal: IMG_9383 13:20:51, IMG_9384 13:20:53, ...
+    IMG_9394 13:21:14 (no sub-seconds)."""
+    photos = scan_photos(PHOTOS).photos
+    taken = np.array([p.taken_s for p in photos])
+    assert [p.name for p in photos][:2] == ["IMG_9383.jpg", "IMG_9384.jpg"]
+    assert taken[1] - taken[0] == 2.0 and taken[-1] - taken[0] == 23.0
+    assert np.all(np.diff(taken) > 0)
