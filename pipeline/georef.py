@@ -308,9 +308,13 @@ def estimate_gps_lag(centres_model: np.ndarray, up_model: np.ndarray, gps: np.nd
     (``fit_ground_similarity``) from the model's own track read that long before each photo
     (``track_at``: the SfM centres are precise, so reading them between photos does not
     average the GPS noise away, as reading the GPS track would) to the fixes as recorded. The
-    best is kept only where it lowers the cost by ``GPS_LAG_MIN_GAIN`` (0 otherwise). Shapes
-    as ``fit_ground_similarity``, ``times_s`` (N,)."""
+    best is kept only where it lowers the cost by ``GPS_LAG_MIN_GAIN`` (0 otherwise), and none
+    is looked for where two photos share a capture time (EXIF's whole seconds for photos taken
+    faster than one a second: the track between them is unknown; costs NaN). Shapes as
+    ``fit_ground_similarity``, ``times_s`` (N,)."""
     centres, times = np.asarray(centres_model, np.float64), np.asarray(times_s, np.float64)
+    if len(np.unique(times)) < len(times):
+        return 0.0, float("nan"), float("nan")
     lags = np.arange(-GPS_LAG_MAX_S, GPS_LAG_MAX_S + GPS_LAG_STEP_S / 2, GPS_LAG_STEP_S)
     lags[np.argmin(np.abs(lags))] = 0.0
     costs = []

@@ -252,6 +252,8 @@ def test_a_gps_lag_is_found_and_none_is_made_up():
     where = track_at(times, model, times - lag)
     scale, R, t, _ = fit_ground_similarity(where, up, fixes, threshold_m=10.0)
     assert position_residuals(scale * where @ R.T + t, fixes)["rms_horizontal_m"] < 4.5
+    # photos of one capture second (times in whole 4 s here): the track between them is unknown
+    assert estimate_gps_lag(model, up, fixes, np.floor(times / 4) * 4, threshold_m=10.0)[0] == 0.0
     model, up, fixes, times = _lawnmower_flight(lag_s=0.0, noise_m=3.0, seed=1)
     assert estimate_gps_lag(model, up, fixes, times, threshold_m=10.0)[0] == 0.0
 
