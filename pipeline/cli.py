@@ -17,11 +17,12 @@ import logging
 import sys
 import traceback
 
+from pipeline.exit_status import EXIT_CRASHED, EXIT_USAGE
+
 # Subcommand modules under pipeline.commands, in the order ``d2hc --help`` lists them.
 COMMANDS = ("info", "sfm", "convert", "synth", "depth", "eval", "train", "run", "status",
             "report")
 
-EXIT_CRASH, EXIT_USAGE = 1, 2
 # OSErrors that a user fixes in the paths or files they gave
 _PATH_ERRORS = (FileNotFoundError, NotADirectoryError, IsADirectoryError, PermissionError,
                 FileExistsError)
@@ -60,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
         _report(args, "crashed", f"{type(exc).__name__}: {exc}")
         if not args.debug:
             print(f"d2hc {args.command}: (run with --debug for the traceback)", file=sys.stderr)
-        return EXIT_CRASH
+        return EXIT_CRASHED
 
 
 def _command_in(argv: list[str]) -> str | None:

@@ -195,10 +195,11 @@ def _huber_plane_similarity(m: np.ndarray, g: np.ndarray, a: complex, b: complex
     """``g = a m + b`` (complex, as ``_weighted_plane_similarity``) fitted with Huber's loss
     (quadratic within ``delta`` metres, linear beyond) by reweighted least squares from
     (a, b): a convex problem, so the fit has one minimum, whatever the start."""
+    reach = np.abs(m - m.mean()).max()   # how far a change of a moves a point
     for _ in range(100):
         w = delta / np.maximum(np.abs(g - (a * m + b)), delta)
         a_new, b_new = _weighted_plane_similarity(m, g, w)
-        step = abs(a_new - a) * np.abs(m - m.mean()).max() + abs(b_new - b)
+        step = abs(a_new - a) * reach + abs(b_new - b)
         a, b = a_new, b_new
         if step < 1e-9 * max(1.0, delta):
             break

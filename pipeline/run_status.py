@@ -29,9 +29,6 @@ from pipeline.run_location import run_location
 from pipeline.stages.spec import Registry
 from pipeline.store import FailureRecord, RunStore
 
-# Exit statuses of ``d2hc run`` (also in its help), which ``d2hc status`` returns too.
-EXIT_COMPLETE, EXIT_CRASHED, EXIT_USAGE, EXIT_INCOMPLETE = 0, 1, 2, 3
-
 _SCHEDULER_THREADS = re.compile(r"(\d+) workers, (\d+) threads")
 
 

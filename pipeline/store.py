@@ -141,7 +141,6 @@ def _file_size(path: Path) -> int:
         return -1
 
 
-
 def _checked_body(chunk: bytes) -> memoryview | None:
     """A chunk's compressed bytes when its trailing crc32c (4 bytes, little-endian: zarr's
     ``Crc32cCodec`` after zstd) matches them, else None."""
@@ -149,6 +148,7 @@ def _checked_body(chunk: bytes) -> memoryview | None:
     if len(chunk) < 4 or crc32c.crc32c(body) != int.from_bytes(chunk[-4:], "little"):
         return None
     return body
+
 
 class RunStore:
     """Handle on a run folder; cheap to create, pickles as its path and stage registry.

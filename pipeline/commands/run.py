@@ -19,7 +19,7 @@ import sys
 
 from pipeline.commands import positive_int
 from pipeline.run_location import join
-from pipeline.run_status import EXIT_INCOMPLETE
+from pipeline.exit_status import EXIT_INCOMPLETE
 from pipeline.runner.driver import RunSummary, run_pipeline
 from pipeline.runner.execute import Terminated
 from pipeline.stages.registry import REGISTRY

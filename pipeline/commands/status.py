@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import argparse
 
-from pipeline.run_status import EXIT_COMPLETE, EXIT_INCOMPLETE, format_status, run_status
+from pipeline.exit_status import EXIT_COMPLETE, EXIT_INCOMPLETE
+from pipeline.run_status import format_status, run_status
 
 
 def run(args: argparse.Namespace) -> int:

@@ -213,24 +213,24 @@ def filter_kept_shares(store, views: list[int], block_bytes: int = 64 << 20
     view, so that one bad chunk costs only its own view."""
     from pipeline.store import CorruptChunkError
 
-    _, height, width = store.shape
-    block = max(1, block_bytes // max(1, height * width))
-    read, shares, errors = [], [], []
-    for start in range(0, len(views), block):
-        chunk = views[start:start + block]
+    def masks(block: list[int]) -> list[tuple[int, np.ndarray]]:
         try:
-            masks = store.read_views("mask", chunk)
+            return list(zip(block, store.read_views("mask", block)))
         except CorruptChunkError:
-            masks = None
-        for i, v in enumerate(chunk):
-            if masks is None:
-                try:
-                    mask = store.read("mask", v)
-                except CorruptChunkError as exc:
-                    errors.append(str(exc))
-                    continue
-            else:
-                mask = masks[i]
+            pass
+        readable = []
+        for v in block:
+            try:
+                readable.append((v, store.read("mask", v)))
+            except CorruptChunkError as exc:
+                errors.append(str(exc))
+        return readable
+
+    _, height, width = store.shape
+    size = max(1, block_bytes // max(1, height * width))
+    read, shares, errors = [], [], []
+    for start in range(0, len(views), size):
+        for v, mask in masks(views[start:start + size]):
             read.append(v)
             shares.append(np.count_nonzero(mask) / mask.size)
     return read, np.asarray(shares, dtype=np.float64), errors

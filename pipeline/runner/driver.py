@@ -40,11 +40,12 @@ from pipeline.config import RunConfig, config_yaml, crs_wkt, stage_config
 from pipeline.fingerprint import config_fingerprint, file_fingerprint, scene_fingerprint
 from pipeline.disk import (RunFolderError, check_run_folder, disk_error_message, is_disk_error,
                            refuse_url, run_bytes_estimate, warn_if_short_of_space)
+from pipeline.exit_status import EXIT_COMPLETE, EXIT_INCOMPLETE
 from pipeline.georef import check_scene_in_crs
 from pipeline.run_folder import (CONFIG_FILE, RUN_STATE_FILE, TASK_LOG_FILE, driver_alive,
                                  read_run_state, read_tile_plan, work_folder)
 from pipeline.run_location import RunLocation, run_location
-from pipeline.run_status import EXIT_COMPLETE, EXIT_INCOMPLETE, stage_totals
+from pipeline.run_status import stage_totals
 from pipeline.runner import cluster as clusters
 from pipeline.runner.execute import (DependencyFailed, Outcome, Progress, SchedulerLost,
                                      run_in_process, run_on_dask)
@@ -61,7 +62,6 @@ from pipeline.view_cost import scene_estimate, view_seconds
 from tiling import ProductFrame, crs_ground_frame, ground_frame_from_cameras
 
 log = logging.getLogger("d2hc.run")
-
 
 
 @dataclass(frozen=True)

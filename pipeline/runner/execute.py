@@ -9,6 +9,7 @@ per stage as tqdm bars advanced as tasks complete (``as_completed``).
 
 from __future__ import annotations
 
+import itertools
 import logging
 import time
 from collections.abc import Callable, Sequence
@@ -124,13 +125,8 @@ def _submit(client, tasks: Sequence[Task], retries: int) -> dict:
 
     keys = {t.key for t in tasks}
     futures: dict = {}
-    runs: list[list[Task]] = []
-    for task in tasks:
-        if runs and runs[-1][0].resources == task.resources:
-            runs[-1].append(task)
-        else:
-            runs.append([task])
-    for run in runs:
+    for _, same in itertools.groupby(tasks, key=lambda t: t.resources):
+        run = list(same)
         graph = {}
         for task in run:
             deps = [futures[d] if d in futures else TaskRef(d) for d in task.deps if d in keys]

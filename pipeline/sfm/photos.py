@@ -11,8 +11,10 @@ stores it (above sea level); sizes (width, height) in pixels after EXIF orientat
 
 from __future__ import annotations
 
+import calendar
 import hashlib
 import logging
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -107,9 +109,6 @@ def _degrees(dms, ref) -> float | None:
 def _taken_s(stamp, subsec) -> float | None:
     """EXIF ``YYYY:MM:DD HH:MM:SS`` (and its fraction ``subsec``, digits) as seconds, None
     when absent or malformed."""
-    import calendar
-    import time
-
     try:
         seconds = calendar.timegm(time.strptime(_text(stamp), "%Y:%m:%d %H:%M:%S"))
     except ValueError:
