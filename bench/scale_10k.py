@@ -167,6 +167,30 @@ def task_seconds(out: Path, since: float) -> float:
     return total
 
 
+def idle_breakdown(out: Path, state: dict) -> dict[str, float]:
+    """Where the task slots stood idle in the run of ``state`` (``OUT/run.json``), slot-seconds
+    summed over the workers that ran its tasks (``OUT/tasks.jsonl``): before each slot's first
+    task (the driver's start), between tasks of one stage (dispatch), where a slot waits
+    for the next stage (its tasks, and the serial tile, merge and report tasks, running on
+    other slots: phase tails), and after each slot's last task."""
+    t0, t1 = state["started_unix"], state["finished_unix"]
+    by_worker: dict[str, list[tuple[float, float, str]]] = {}
+    for line in (out / "tasks.jsonl").read_text().splitlines():
+        entry = json.loads(line)
+        if entry["run_started_unix"] >= t0 - 1e-6:
+            by_worker.setdefault(entry["worker"], []).append(
+                (entry["started"] - t0, entry["started"] - t0 + entry["seconds"], entry["stage"]))
+    idle = {"start": 0.0, "between_tasks": 0.0, "between_stages": 0.0, "end": 0.0}
+    for tasks in by_worker.values():
+        tasks.sort()
+        idle["start"] += max(tasks[0][0], 0.0)
+        for (_, end, stage), (start, _, next_stage) in zip(tasks, tasks[1:]):
+            gap = max(start - end, 0.0)
+            idle["between_tasks" if stage == next_stage else "between_stages"] += gap
+        idle["end"] += max(t1 - t0 - max(end for _, end, _ in tasks), 0.0)
+    return idle
+
+
 def finished_run(proc: subprocess.Popen, out: Path, what: str) -> dict:
     """Wait for the driver; its ``OUT/run.json`` (AssertionError with its stderr on a failure)."""
     _, err = proc.communicate()
@@ -195,7 +219,8 @@ def undisturbed(scene: Path, out: Path, workers: int, work: Path) -> dict:
     tasks = task_seconds(out, state["started_unix"])
     return {"wall_s": wall, "task_s": tasks, "driver_s": state["driver_s"],
             "driver_rss_mb": state["driver_peak_rss_mb"], "scheduler_rss_mb": scheduler_mb,
-            "overhead": 1 - tasks / (workers * wall), "cpu_s": cpu}
+            "overhead": 1 - tasks / (workers * wall), "cpu_s": cpu,
+            "idle_slot_s": idle_breakdown(out, state)}
 
 
 def killed_and_resumed(scene: Path, out: Path, views: int, workers: int, work: Path) -> dict:
@@ -246,7 +271,7 @@ def main() -> None:
             clock = time.perf_counter()
             write_grid_survey(scene, views, (width, height))
             print(f"  wrote {views} views in {time.perf_counter() - clock:.1f} s")
-        row = {"views": views, **undisturbed(scene, args.work / "ref", args.workers, args.work)}
+        row = {"views": views, "workers": args.workers, **undisturbed(scene, args.work / "ref", args.workers, args.work)}
         print(json.dumps(row), flush=True)
         if not args.no_kill:
             row.update(killed_and_resumed(scene, args.work / "resumed", views, args.workers,
@@ -277,6 +302,12 @@ def print_table(rows: list[dict]) -> None:
               f"{r['scheduler_rss_mb']:.0f} | {d.get('plan', 0):.2f} | {d.get('submit', 0):.2f} | "
               f"{d.get('record', 0):.2f} | {100 * r['overhead']:.1f}% | {cpu['driver']:.1f} / "
               f"{cpu['scheduler']:.1f} / {cpu['workers']:.1f} ({r['task_s']:.1f}) | {resumed} |")
+    print("\nIdle task slots (slot-s, and share of slots x wall): before the first task | "
+          "between tasks of a stage | waiting for the next stage | after the last task")
+    for r in rows:
+        slots = r["wall_s"] * r["workers"]
+        print(f"  {r['views']} views: " + " | ".join(
+            f"{k} {v:.1f} ({100 * v / slots:.1f}%)" for k, v in r["idle_slot_s"].items()))
     if len(rows) > 1:
         a, b = rows[0], rows[-1]
         print(f"{b['views']} vs {a['views']} views: wall x{b['wall_s'] / a['wall_s']:.2f}, driver RSS "

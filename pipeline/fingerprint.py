@@ -40,7 +40,10 @@ def _float_text(x: float) -> str:
 
 
 def _floats_text(values) -> str:
-    return ",".join(_float_text(v) for v in np.asarray(values, dtype=np.float64).reshape(-1))
+    flat = np.asarray(values, dtype=np.float64).reshape(-1)
+    if np.isfinite(flat).all():   # _float_text's format inline: half the time at 10,000 views
+        return ",".join([f"{x + 0.0:.{_SIGNIFICANT_DIGITS - 1}e}" for x in flat.tolist()])
+    return ",".join(_float_text(v) for v in flat)
 
 
 def scene_fingerprint(scene: Scene) -> str:

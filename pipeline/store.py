@@ -634,9 +634,10 @@ class RunStore:
         if name not in {a.name for a in self.registry.arrays}:
             raise ValueError(f"unknown array {name!r}")
         views = [int(v) for v in views]
+        num_views = self.shape[0]
         for v in views:
-            if not 0 <= v < self.shape[0]:
-                raise IndexError(f"read({name}): view {v} out of range 0..{self.shape[0] - 1}")
+            if not 0 <= v < num_views:
+                raise IndexError(f"read({name}): view {v} out of range 0..{num_views - 1}")
         if self.location.is_local:
             rows = self._read_chunk_files(name, views) if self._own_codecs(name) else None
             if rows is not None:
@@ -674,9 +675,12 @@ class RunStore:
         dtype, item = array.dtype.newbyteorder("<"), tuple(array.chunks[1:])
         rows = np.empty((len(views), *item), dtype=array.dtype)
         zstd = self._zstd
+        folder = str(self.location.local_path(f"{ZARR_NAME}/{name}"))   # as _chunk_name
+        encode, zeros = array.metadata.encode_chunk_key, (0,) * (array.ndim - 1)
         for i, v in enumerate(views):
-            try:
-                body = _checked_body(self._chunk_path(name, v).read_bytes())
+            try:   # plain strings and open(): pathlib's objects were half of this loop's time
+                with open(f"{folder}/{encode((v,) + zeros)}", "rb") as f:
+                    body = _checked_body(f.read())
             except FileNotFoundError:
                 return None
             if body is None:

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from pipeline.image_io import image_size
-from pipeline.io.mvsnet_cam import read_cam_file, read_pair_file
+from pipeline.io.mvsnet_cam import read_cam_files, read_pair_file
 from pipeline.scene import Scene, View
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
@@ -125,8 +125,7 @@ def read_mvsnet_layout(root: str | Path, layout: MVSNetLayout = MVSNET) -> Scene
                                  f"has no image in {root / layout.image_dir}")
 
     views = []
-    for view_id in ids:
-        cam = read_cam_file(cams[view_id])
+    for view_id, cam in zip(ids, read_cam_files([cams[i] for i in ids])):
         width, height = image_size(images[view_id])
         cx, cy = cam.K[0, 2], cam.K[1, 2]
         if not (0 <= cx <= width and 0 <= cy <= height):
