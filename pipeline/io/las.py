@@ -396,13 +396,16 @@ def _product_points(chunk: np.ndarray, to_product, path: Path) -> np.ndarray:
 def ply_to_las(ply_path: str | os.PathLike, las_path: str | os.PathLike,
                to_product: Callable[[np.ndarray], np.ndarray] | None = None,
                crs_wkt: str | None = None, chunk_points: int = 1 << 20,
-               frame_json: str | None = None) -> int:
+               frame_json: str | None = None,
+               bounds: tuple[np.ndarray, np.ndarray, int] | None = None) -> int:
     """Stream a merged PLY (``pipeline.io.ply`` layout) into a LAS/LAZ file; returns the count.
 
     ``to_product``: (N, 3) float64 world points -> (N, 3) float64 product coordinates (a
     ground-frame or CRS transform), called twice per chunk (a first pass finds the bounds the
     layout needs, a second writes); None = identity. ``crs_wkt``: see ``las_layout``;
-    ``frame_json``: see ``LasLayout``.
+    ``frame_json``: see ``LasLayout``. ``bounds``: (min (3,), max (3,), largest view) of the
+    product coordinates and views, where known (the fuse markers'): the first pass is skipped
+    (a quarter of the time), and the file is the same as with it.
     ``las_path`` ends in ``.laz`` (compressed) or ``.las``. Memory: about 180 bytes per point
     of ``chunk_points`` (190 MiB at the default), whatever the point count
     (``bench/las_memory.py``). ValueError naming the file for a PLY without x/y/z, with
@@ -416,7 +419,10 @@ def ply_to_las(ply_path: str | os.PathLike, las_path: str | os.PathLike,
     columns = _PlyColumns(ply_path, read_ply_header(ply_path))
     lo, hi = np.zeros(3), np.zeros(3)
     max_view = 0
-    for i, chunk in enumerate(columns.chunks(chunk_points)):
+    if bounds is not None:
+        lo, hi, max_view = np.asarray(bounds[0], np.float64), np.asarray(bounds[1], np.float64), \
+            int(bounds[2])
+    for i, chunk in enumerate(() if bounds is not None else columns.chunks(chunk_points)):
         points = _product_points(chunk, to_product, ply_path)
         if not np.isfinite(points).all():
             raise ValueError(f"{ply_path}: {int((~np.isfinite(points)).any(axis=1).sum())} "

@@ -110,6 +110,21 @@ def ply_cloud(ctx: RunContext, cloud: TileCloud):
                     attributes=attributes)
 
 
+def product_bounds(ctx: RunContext, ply) -> dict:
+    """What the merge's LAS/LAZ layout needs of a tile's points (``ply``: its ``PlyCloud``):
+    ``product_min`` / ``product_max`` (3,) of their product coordinates and ``max_view``, so
+    that the merge need not read the merged cloud twice; empty for a tile without points or
+    with a non-finite product coordinate (the merge then reads it twice)."""
+    if len(ply.points) == 0:
+        return {}
+    product = ctx.products.from_file(ply.points)
+    if not np.isfinite(product).all():
+        return {}
+    return {"product_min": product.min(axis=0).tolist(),
+            "product_max": product.max(axis=0).tolist(),
+            "max_view": int(ply.attributes["view"].max())}
+
+
 def task(ctx: RunContext, tiles: tuple, grid: dict, *after) -> TaskReport:
     """Write the PLY and merge keys of each of ``tiles`` ((index, id, views) each) not done
     yet: the points of its views in its core (atomically), then its marker."""
@@ -136,9 +151,11 @@ def task(ctx: RunContext, tiles: tuple, grid: dict, *after) -> TaskReport:
                 raise errors[tile_id]
             cloud = clouds[tile_id]
             location.write_arrays(tile_keys_name(tile_id), cloud.keys)
+            ply = ply_cloud(ctx, cloud)
             with location.writing(tile_name(tile_id)) as path:
-                write_ply(path, ply_cloud(ctx, cloud))
-            store.mark_done("fuse", tile_id, {"num_points": len(cloud), "num_views": len(views)})
+                write_ply(path, ply)
+            store.mark_done("fuse", tile_id, {"num_points": len(cloud), "num_views": len(views),
+                                              **product_bounds(ctx, ply)})
             computed.append(tile_id)
             points += len(cloud)
         except Exception as exc:

@@ -68,11 +68,12 @@ def task(ctx: RunContext, tile_ids: tuple[str, ...], *after) -> TaskReport:
                 write_ply(paths["ply"], ply_cloud(ctx, TileCloud.empty(fuse.colors,
                                                                        fuse.normals)))
                 total = 0
-            products = ctx.products
+            products, bounds = ctx.products, _fused_bounds(store, tile_ids)
             for fmt, path in paths.items():
                 if fmt != "ply":
                     ply_to_las(paths["ply"], path, to_product=products.from_file,
-                               crs_wkt=products.crs_wkt, frame_json=products.frame_json())
+                               crs_wkt=products.crs_wkt, frame_json=products.frame_json(),
+                               bounds=bounds)
             if "ply" not in merge.formats:
                 paths["ply"].unlink()
         for fmt in {"ply", "laz", "las"} - set(merge.formats):     # of an earlier config
@@ -86,6 +87,19 @@ def task(ctx: RunContext, tile_ids: tuple[str, ...], *after) -> TaskReport:
         store.mark_failed("merge", "run", exc)
         return task_report("merge", "merge", started, clock, failed=("run",))
     return task_report("merge", "merge", started, clock, computed=("run",), num_points=total)
+
+
+def _fused_bounds(store, tile_ids: tuple[str, ...]) -> tuple | None:
+    """(product min (3,), max (3,), largest view) of the points of ``tile_ids``, from their
+    fuse markers (``fuse.product_bounds``); None when a tile with points has none (fused by an
+    older d2hc, or a non-finite coordinate) or no tile has points."""
+    records = [store.done_record("fuse", t) or {} for t in tile_ids]
+    records = [r for r in records if r.get("num_points", 1) > 0]
+    if not records or any("product_min" not in r for r in records):
+        return None
+    return (np.min([r["product_min"] for r in records], axis=0),
+            np.max([r["product_max"] for r in records], axis=0),
+            max(int(r["max_view"]) for r in records))
 
 
 def _merge_section(config: dict):

@@ -77,6 +77,28 @@ def test_cloud_and_laz_keep_millimetres(runs):
     assert pyproj.CRS.from_wkt(las["crs_wkt"]).to_epsg() == 32632
 
 
+def test_the_merge_reads_its_cloud_once_and_writes_the_laz_of_two_passes(runs, tmp_path):
+    """The fuse markers hold their tiles' product bounds; from them the merge writes the LAZ
+    that reading the merged cloud twice (bounds, then points) gives."""
+    import json
+
+    from pipeline.io.las import ply_to_las
+    from pipeline.stages.registry import REGISTRY
+    from pipeline.store import RunStore
+    from tiling.product_frame import ProductFrame
+
+    far = runs[1]
+    store = RunStore.open(far, REGISTRY)
+    records = [store.done_record("fuse", t) for t in store.done_keys("fuse")]
+    assert records and all("product_min" in r for r in records if r["num_points"])
+    written = read_las(far / "merged.laz")
+    products = ProductFrame.from_dict({**json.loads(written["frame_json"]),
+                                       "crs_wkt": written["crs_wkt"]})
+    ply_to_las(far / "merged.ply", tmp_path / "two_passes.laz", to_product=products.from_file,
+               crs_wkt=products.crs_wkt, frame_json=products.frame_json())
+    assert (tmp_path / "two_passes.laz").read_bytes() == (far / "merged.laz").read_bytes()
+
+
 def test_the_dsm_is_the_same_moved(runs):
     near, near_grid, _, _ = read_raster(runs[0] / "dsm.tif")
     far, far_grid, crs, _ = read_raster(runs[1] / "dsm.tif")

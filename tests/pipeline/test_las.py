@@ -139,6 +139,25 @@ def test_chunked_output_is_identical_to_one_chunk(tmp_path, name):
     assert (tmp_path / "small" / name).read_bytes() == (tmp_path / name).read_bytes()
 
 
+@pytest.mark.parametrize("max_view", [40, 70000])
+def test_known_bounds_give_the_file_of_two_passes(tmp_path, max_view):
+    """The merge passes the bounds its tiles recorded: one pass over the cloud, same bytes."""
+    cloud = _cloud(3000, shift=UTM, max_view=max_view)
+    write_ply(tmp_path / "merged.ply", cloud)
+    swap = np.array([[0, 1, 0], [1, 0, 0], [0, 0, -1.0]])
+    to_product = lambda p: p @ swap.T + 1000.0   # noqa: E731
+    product, views = to_product(cloud.points), cloud.attributes["view"]
+    tiles = np.array_split(np.arange(3000), 3)   # per tile, as the fuse markers hold them
+    bounds = (np.min([product[t].min(axis=0) for t in tiles], axis=0),
+              np.max([product[t].max(axis=0) for t in tiles], axis=0),
+              max(int(views[t].max()) for t in tiles))
+    ply_to_las(tmp_path / "merged.ply", tmp_path / "two.laz", to_product=to_product,
+               chunk_points=1000)
+    ply_to_las(tmp_path / "merged.ply", tmp_path / "one.laz", to_product=to_product,
+               chunk_points=1000, bounds=bounds)
+    assert (tmp_path / "one.laz").read_bytes() == (tmp_path / "two.laz").read_bytes()
+
+
 def test_failed_write_leaves_no_file_and_the_old_one_intact(tmp_path):
     write_ply(tmp_path / "merged.ply", _cloud(3000))
     target = tmp_path / "merged.laz"
