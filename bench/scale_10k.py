@@ -5,7 +5,9 @@ compute is small and the driver and scheduler are what grows), in one invocation
 
 1. An undisturbed run: ``d2hc run --scheduler`` in a process of its own, against a scheduler
    process and ``--workers`` single-threaded worker processes started here (so the driver's
-   and the scheduler's memory are measured apart: the VmHWM of each process). The driver's
+   and the scheduler's memory are measured apart: the VmHWM of each process; the workers
+   started with ``--preload pipeline.worker_preload``, as the README's cluster recipes say,
+   unless ``--no-preload``). The driver's
    own time by activity (plan, submit, verify, ...) is what it writes into ``OUT/run.json``.
    Overhead share = 1 - (sum of the task seconds in ``OUT/tasks.jsonl``) / (task slots x the
    run's wall time): everything but the tasks' own compute, idle slots at phase tails included.
@@ -21,7 +23,7 @@ compute is small and the driver and scheduler are what grows), in one invocation
 Times on a shared machine are noisy: compare ratios from one invocation.
 
 Usage: python bench/scale_10k.py --views 1000 3000 10000 [--size 32x24] [--workers 2]
-       [--work /tmp/d2hc_scale10k] [--keep]
+       [--work /tmp/d2hc_scale10k] [--keep] [--no-kill] [--no-preload]
 """
 
 from __future__ import annotations
@@ -102,7 +104,7 @@ class Cluster:
     """A scheduler and ``workers`` worker processes (each nanny and its worker a process group of
     their own); ``kill`` SIGKILLs every group at once, the driver's too."""
 
-    def __init__(self, workers: int, folder: Path):
+    def __init__(self, workers: int, folder: Path, preload: bool = True):
         folder.mkdir(parents=True, exist_ok=True)
         scheduler_file = folder / "scheduler.json"
         scheduler_file.unlink(missing_ok=True)
@@ -118,7 +120,8 @@ class Cluster:
         self.address = json.loads(scheduler_file.read_text())["address"]
         self.workers = [subprocess.Popen(
             [str(bin_dir / "dask"), "worker", self.address, "--nthreads", "1",
-             "--no-dashboard", "--memory-limit", "0"],
+             "--no-dashboard", "--memory-limit", "0",
+             *(["--preload", "pipeline.worker_preload"] if preload else [])],
             start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
             for _ in range(workers)]
         self.groups = [self.scheduler.pid] + [w.pid for w in self.workers]
@@ -200,9 +203,9 @@ def finished_run(proc: subprocess.Popen, out: Path, what: str) -> dict:
     return state
 
 
-def undisturbed(scene: Path, out: Path, workers: int, work: Path) -> dict:
+def undisturbed(scene: Path, out: Path, workers: int, work: Path, preload: bool) -> dict:
     shutil.rmtree(out, ignore_errors=True)
-    cluster = Cluster(workers, work / "cluster")
+    cluster = Cluster(workers, work / "cluster", preload)
     try:
         before = CpuMeter({"scheduler": [cluster.scheduler.pid],
                            "workers": [w.pid for w in cluster.workers]}).stop()
@@ -223,9 +226,10 @@ def undisturbed(scene: Path, out: Path, workers: int, work: Path) -> dict:
             "idle_slot_s": idle_breakdown(out, state)}
 
 
-def killed_and_resumed(scene: Path, out: Path, views: int, workers: int, work: Path) -> dict:
+def killed_and_resumed(scene: Path, out: Path, views: int, workers: int, work: Path,
+                       preload: bool) -> dict:
     shutil.rmtree(out, ignore_errors=True)
-    cluster = Cluster(workers, work / "cluster")
+    cluster = Cluster(workers, work / "cluster", preload)
     try:
         proc = cluster.driver(scene, out)
         marks = out / "done" / "filter"
@@ -235,7 +239,7 @@ def killed_and_resumed(scene: Path, out: Path, views: int, workers: int, work: P
     finally:
         cluster.kill()
     filtered_at_kill = sum(1 for _ in os.scandir(out / "done" / "filter"))
-    cluster = Cluster(workers, work / "cluster")
+    cluster = Cluster(workers, work / "cluster", preload)
     try:
         state = finished_run(cluster.driver(scene, out), out, "resumed run")
     finally:
@@ -260,9 +264,14 @@ def main() -> None:
     parser.add_argument("--work", type=Path, default=Path("/tmp/d2hc_scale10k"))
     parser.add_argument("--no-kill", action="store_true", help="skip the kill + resume")
     parser.add_argument("--keep", action="store_true", help="keep the scenes and run folders")
+    parser.add_argument("--no-preload", action="store_true",
+                        help="workers without --preload pipeline.worker_preload (they import "
+                             "torch and the stages when the run's driver connects)")
     args = parser.parse_args()
     width, height = (int(x) for x in args.size.split("x"))
-    print(f"CPU: {cpu_flags()}; {os.cpu_count()} cores; {args.workers} workers x 1 thread; "
+    preload = not args.no_preload
+    print(f"CPU: {cpu_flags()}; {os.cpu_count()} cores; {args.workers} workers x 1 thread"
+          f"{', preloaded (pipeline.worker_preload)' if preload else ', not preloaded'}; "
           f"views {width}x{height}")
     rows = []
     for views in sorted(args.views):
@@ -271,11 +280,12 @@ def main() -> None:
             clock = time.perf_counter()
             write_grid_survey(scene, views, (width, height))
             print(f"  wrote {views} views in {time.perf_counter() - clock:.1f} s")
-        row = {"views": views, "workers": args.workers, **undisturbed(scene, args.work / "ref", args.workers, args.work)}
+        row = {"views": views, "workers": args.workers,
+               **undisturbed(scene, args.work / "ref", args.workers, args.work, preload)}
         print(json.dumps(row), flush=True)
         if not args.no_kill:
             row.update(killed_and_resumed(scene, args.work / "resumed", views, args.workers,
-                                          args.work))
+                                          args.work, preload))
             row["identical"] = ((args.work / "resumed" / "merged.ply").read_bytes()
                                 == (args.work / "ref" / "merged.ply").read_bytes())
         rows.append(row)

@@ -20,10 +20,12 @@ import sys
 
 def slurm_cluster(args):
     """The ``SLURMCluster`` of ``args``: one worker process per job, single-threaded tasks
-    (d2hc sizes torch threads per worker), ``GPU=1`` resources and ``--gres`` with ``--gpu``."""
+    (d2hc sizes torch threads per worker), torch and the stages imported as each worker starts
+    (``pipeline.worker_preload``), ``GPU=1`` resources and ``--gres`` with ``--gpu``."""
     from dask_jobqueue import SLURMCluster
 
-    extra_args = ["--resources", "GPU=1"] if args.gpu else []
+    extra_args = ["--preload", "pipeline.worker_preload"]
+    extra_args += ["--resources", "GPU=1"] if args.gpu else []
     directives = ["--gres=gpu:1"] if args.gpu else []
     return SLURMCluster(cores=args.cores, processes=1, memory=args.memory,
                         walltime=args.walltime, queue=args.queue, python=sys.executable,

@@ -41,7 +41,7 @@ def _float_text(x: float) -> str:
 
 def _floats_text(values) -> str:
     flat = np.asarray(values, dtype=np.float64).reshape(-1)
-    if np.isfinite(flat).all():   # _float_text's format inline: half the time at 10,000 views
+    if np.isfinite(flat).all():   # _float_text's format inline: a quarter faster
         return ",".join([f"{x + 0.0:.{_SIGNIFICANT_DIGITS - 1}e}" for x in flat.tolist()])
     return ",".join(_float_text(v) for v in flat)
 

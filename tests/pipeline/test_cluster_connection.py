@@ -87,9 +87,10 @@ def _certificates(folder: Path) -> dict[str, Path]:
 
 
 @contextlib.contextmanager
-def dask_cluster(folder: Path, *options: str):
+def dask_cluster(folder: Path, *options: str, worker_options: tuple[str, ...] = ()):
     """(address, scheduler process) of a ``dask scheduler`` and one ``dask worker`` on loopback,
-    both started with ``options`` (e.g. TLS files); stopped on exit."""
+    both started with ``options`` (e.g. TLS files), the worker also with ``worker_options``;
+    stopped on exit."""
     scheduler_file = folder / "scheduler.json"
     procs = [subprocess.Popen([*SCHEDULER, "--host", "127.0.0.1", "--port", "0",
                                "--no-dashboard", "--scheduler-file", str(scheduler_file),
@@ -100,7 +101,8 @@ def dask_cluster(folder: Path, *options: str):
             time.sleep(0.2)
         address = json.loads(scheduler_file.read_text())["address"]
         procs.append(subprocess.Popen([*WORKER, address, "--nthreads", "1", "--host",
-                                       "127.0.0.1", "--no-dashboard", *options],
+                                       "127.0.0.1", "--no-dashboard", *options,
+                                       *worker_options],
                                       stderr=subprocess.DEVNULL))
         yield address, procs[0]
     finally:
@@ -185,6 +187,22 @@ def test_a_scheduler_that_dies_mid_run_stops_it_resumably(run_scene, tmp_path, c
     assert main(["status", str(out)]) == 3
     status = capsys.readouterr().out
     assert "stopped" in status and f"{len(kept)}/8" in status, status
+
+
+def test_a_preloaded_worker_has_torch_and_the_stages_before_any_run(tmp_path):
+    """The README's recipes start workers with ``--preload pipeline.worker_preload``: they
+    import torch and the stages when they start, not in the first seconds of a run."""
+    from distributed import Client
+
+    modules = ("torch", "pipeline.stages.registry", "pipeline.stages.infer")
+    for preload in ((), ("--preload", "pipeline.worker_preload")):
+        folder = tmp_path / ("preloaded" if preload else "plain")
+        folder.mkdir()
+        with dask_cluster(folder, worker_options=preload) as (address, _), \
+                Client(address, timeout=60) as client:
+            client.wait_for_workers(1, timeout=120)
+            imported = client.run(lambda: [m in sys.modules for m in modules])
+            assert list(imported.values()) == [[bool(preload)] * len(modules)], imported
 
 
 # --- connecting while the run is prepared ----------------------------------------------------
