@@ -7,10 +7,11 @@ compute is small and the driver and scheduler are what grows), in one invocation
    process and ``--workers`` single-threaded worker processes started here (so the driver's
    and the scheduler's memory are measured apart: the VmHWM of each process; the workers
    started with ``--preload pipeline.worker_preload``, as the README's cluster recipes say,
-   unless ``--no-preload``). The driver's
-   own time by activity (plan, submit, verify, ...) is what it writes into ``OUT/run.json``.
+   unless ``--no-preload``). The driver's own time by activity (plan, submit, verify, ...)
+   is what it writes into ``OUT/run.json``.
    Overhead share = 1 - (sum of the task seconds in ``OUT/tasks.jsonl``) / (task slots x the
-   run's wall time): everything but the tasks' own compute, idle slots at phase tails included.
+   run's wall time): everything but the tasks' own compute, idle slots at phase tails included
+   (``idle_breakdown`` says where they fall).
    Beside it, the CPU seconds of each role's processes (driver, scheduler, workers: the nannies
    and their worker processes), sampled while the run goes on: on a machine where the
    scheduler and the driver share the workers' cores, their CPU is taken from the task slots.
