@@ -675,12 +675,9 @@ class RunStore:
         dtype, item = array.dtype.newbyteorder("<"), tuple(array.chunks[1:])
         rows = np.empty((len(views), *item), dtype=array.dtype)
         zstd = self._zstd
-        folder = str(self.location.local_path(f"{ZARR_NAME}/{name}"))   # as _chunk_name
-        encode, zeros = array.metadata.encode_chunk_key, (0,) * (array.ndim - 1)
         for i, v in enumerate(views):
-            try:   # plain strings and open(): pathlib's objects were half of this loop's time
-                with open(f"{folder}/{encode((v,) + zeros)}", "rb") as f:
-                    body = _checked_body(f.read())
+            try:
+                body = _checked_body(self._chunk_path(name, v).read_bytes())
             except FileNotFoundError:
                 return None
             if body is None:

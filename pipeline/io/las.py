@@ -393,6 +393,27 @@ def _product_points(chunk: np.ndarray, to_product, path: Path) -> np.ndarray:
     return product
 
 
+def _bounds_pass(columns: _PlyColumns, to_product, ply_path: Path,
+                 chunk_points: int) -> tuple[np.ndarray, np.ndarray, int]:
+    """(min (3,), max (3,), largest view) of the product coordinates and views of the PLY's
+    points (zeros for none), read chunk by chunk; ValueError naming the file for a non-finite
+    coordinate or a negative view."""
+    lo, hi = np.zeros(3), np.zeros(3)
+    max_view = 0
+    for i, chunk in enumerate(columns.chunks(chunk_points)):
+        points = _product_points(chunk, to_product, ply_path)
+        if not np.isfinite(points).all():
+            raise ValueError(f"{ply_path}: {int((~np.isfinite(points)).any(axis=1).sum())} "
+                             "points have non-finite product coordinates")
+        lo = points.min(axis=0) if i == 0 else np.minimum(lo, points.min(axis=0))
+        hi = points.max(axis=0) if i == 0 else np.maximum(hi, points.max(axis=0))
+        if columns.has_view:
+            if chunk["view"].min() < 0:
+                raise ValueError(f"{ply_path}: negative view index {chunk['view'].min()}")
+            max_view = max(max_view, int(chunk["view"].max()))
+    return lo, hi, max_view
+
+
 def ply_to_las(ply_path: str | os.PathLike, las_path: str | os.PathLike,
                to_product: Callable[[np.ndarray], np.ndarray] | None = None,
                crs_wkt: str | None = None, chunk_points: int = 1 << 20,
@@ -417,22 +438,10 @@ def ply_to_las(ply_path: str | os.PathLike, las_path: str | os.PathLike,
     if chunk_points < 1:
         raise ValueError(f"ply_to_las: chunk_points must be >= 1, got {chunk_points}")
     columns = _PlyColumns(ply_path, read_ply_header(ply_path))
-    lo, hi = np.zeros(3), np.zeros(3)
-    max_view = 0
-    if bounds is not None:
-        lo, hi, max_view = np.asarray(bounds[0], np.float64), np.asarray(bounds[1], np.float64), \
-            int(bounds[2])
-    for i, chunk in enumerate(() if bounds is not None else columns.chunks(chunk_points)):
-        points = _product_points(chunk, to_product, ply_path)
-        if not np.isfinite(points).all():
-            raise ValueError(f"{ply_path}: {int((~np.isfinite(points)).any(axis=1).sum())} "
-                             "points have non-finite product coordinates")
-        lo = points.min(axis=0) if i == 0 else np.minimum(lo, points.min(axis=0))
-        hi = points.max(axis=0) if i == 0 else np.maximum(hi, points.max(axis=0))
-        if columns.has_view:
-            if chunk["view"].min() < 0:
-                raise ValueError(f"{ply_path}: negative view index {chunk['view'].min()}")
-            max_view = max(max_view, int(chunk["view"].max()))
+    if bounds is None:
+        bounds = _bounds_pass(columns, to_product, ply_path, chunk_points)
+    lo, hi = np.asarray(bounds[0], np.float64), np.asarray(bounds[1], np.float64)
+    max_view = int(bounds[2])
     try:
         layout = dataclasses.replace(las_layout(lo, hi, columns.extra_dims, crs_wkt=crs_wkt,
                                                 max_view=max_view), frame_json=frame_json)

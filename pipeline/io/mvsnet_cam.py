@@ -26,6 +26,10 @@ import numpy as np
 from pipeline.io.atomic import write_text_atomic
 
 DEFAULT_DEPTH_NUM = 192
+_ATOL, _RTOL = 1e-8, 1e-5
+"""``np.allclose``'s tolerances: a camera's fixed entries (the extrinsic's last row, K's)."""
+_ROTATION_TOLERANCE = 1e-3
+"""Largest ``|R^T R - I|`` entry of an extrinsic's rotation."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -135,10 +139,10 @@ def read_cam_files(paths: list[str | os.PathLike]) -> list[MVSNetCam]:
                 & np.isfinite(depth[:, :2]).all(axis=1)
                 & ((n_depth < 3) | np.isfinite(depth[:, 2]))
                 & ((n_depth < 4) | np.isfinite(depth[:, 3]))
-                & (np.abs(ext[:, 3] - last) <= 1e-8 + 1e-5 * np.abs(last)).all(axis=1)
-                & (orthonormal <= 1e-3) & (np.linalg.det(R) >= 0)
+                & (np.abs(ext[:, 3] - last) <= _ATOL + _RTOL * np.abs(last)).all(axis=1)
+                & (orthonormal <= _ROTATION_TOLERANCE) & (np.linalg.det(R) >= 0)
                 & (K[:, 0, 0] > 0) & (K[:, 1, 1] > 0) & (K[:, 1, 0] == 0)
-                & (np.abs(K[:, 2] - last[1:]) <= 1e-8 + 1e-5 * np.abs(last[1:])).all(axis=1)
+                & (np.abs(K[:, 2] - last[1:]) <= _ATOL + _RTOL * np.abs(last[1:])).all(axis=1)
                 & (depth_max > depth[:, 0]) & (depth[:, 0] > 0))
         for row, i in enumerate(fast):
             if good[row]:
@@ -151,7 +155,7 @@ def read_cam_files(paths: list[str | os.PathLike]) -> list[MVSNetCam]:
 def _close(row: np.ndarray, expected: tuple[float, ...]) -> bool:
     """``np.allclose(row, expected)`` (its tolerances) on a few numbers, without its cost
     (it was a third of reading a cam file: 10,000 views read in seconds)."""
-    return all(abs(a - b) <= 1e-8 + 1e-5 * abs(b) for a, b in zip(row.tolist(), expected))
+    return all(abs(a - b) <= _ATOL + _RTOL * abs(b) for a, b in zip(row.tolist(), expected))
 
 
 def check_camera(K: np.ndarray, cam_from_world: np.ndarray, where: str,
@@ -166,7 +170,7 @@ def check_camera(K: np.ndarray, cam_from_world: np.ndarray, where: str,
                          "0 0 0 1 (a 4x4 world-to-camera transform)")
     R = cam_from_world[:3, :3]
     error = float(np.abs(R.T @ R - np.eye(3)).max())
-    if error > 1e-3 or np.linalg.det(R) < 0:
+    if error > _ROTATION_TOLERANCE or np.linalg.det(R) < 0:
         raise ValueError(f"{ext}: extrinsic's rotation is not a rotation matrix (|R^T R - I| = "
                          f"{error:.3g}, det {np.linalg.det(R):.3g}); expected an orthonormal 3x3 "
                          "block with determinant +1")
