@@ -300,6 +300,8 @@ class _Phases:
         self.run, self.client, self.progress = run, client, progress
         self.reports: list[TaskReport] = []
         self.stats: dict[str, dict] = {}
+        self.filtered: dict[int, tuple] = {}
+        """``PlanContext.filtered``: what this run's filter tasks reported of their views."""
         self.started = time.time()
         self.task_log = _TaskLog(run_location(run.ctx.out))
         self.driver_s = DriverTimes()
@@ -309,8 +311,9 @@ class _Phases:
         finishes (``d2hc status`` takes the stages' rates from them while they run; the
         report's timeline)."""
         if outcome.report is not None:
-            self.task_log.add(json.dumps({**asdict(outcome.report),
-                                          "run_started_unix": self.started}))
+            line = asdict(outcome.report)
+            del line["filtered"]    # the store holds them; the log keeps a short line a task
+            self.task_log.add(json.dumps({**line, "run_started_unix": self.started}))
 
     @property
     def computed_anything(self) -> bool:
@@ -354,6 +357,8 @@ class _Phases:
             entry["computed"] += len(outcome.report.computed)
             entry["skipped"] += len(outcome.report.skipped)
             entry["task_s"] += outcome.report.seconds
+            self.filtered.update((int(row[0]), tuple(row[1:]))
+                                 for row in outcome.report.filtered)
             return
         error = outcome.error
         if is_disk_error(error):
@@ -447,7 +452,8 @@ def _run_stages(phases: _Phases, record_outcome) -> None:
         if any(stage.reads_outcome for stage in group):
             record_outcome()
         run = PlanContext(store, prepared.scene, prepared.ctx, token=run_token(),
-                          computed_anything=phases.computed_anything)
+                          computed_anything=phases.computed_anything,
+                          filtered=phases.filtered)
         tasks: list[Task] = []
         for stage in group:
             run.batch = tasks

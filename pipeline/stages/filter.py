@@ -128,7 +128,7 @@ def task(ctx: RunContext, views: tuple[int, ...], *after) -> TaskReport:
     the median depth of the kept pixels (None when none is kept)."""
     started, clock = time.time(), time.perf_counter()
     store, scene = ctx.store(), worker_scene(ctx)
-    computed, skipped, failed, points = [], [], [], 0
+    computed, skipped, failed, points, summaries = [], [], [], 0, []
     for v in views:
         if store.is_done("filter", v):
             skipped.append(v)
@@ -136,11 +136,14 @@ def task(ctx: RunContext, views: tuple[int, ...], *after) -> TaskReport:
         try:
             arrays, missing = filter_view(ctx, store, scene, v)
             kept = arrays["filtered_depth"][arrays["mask"]]
+            median = float(np.median(kept)) if len(kept) else None
             store.write_view("filter", v, info={
                 "label": scene.views[v].name, "missing_neighbors": missing,
-                "median_depth": float(np.median(kept)) if len(kept) else None}, **arrays)
+                "median_depth": median}, **arrays)
             computed.append(v)
             points += int(arrays["num_points"])
+            summaries.append((v, *arrays["ground_bounds"].tolist(), int(arrays["num_points"]),
+                              float("nan") if median is None else median))
         except Exception as exc:
             if is_disk_error(exc):
                 raise
@@ -148,7 +151,8 @@ def task(ctx: RunContext, views: tuple[int, ...], *after) -> TaskReport:
             store.mark_failed("filter", v, exc, label=scene.views[v].name)
             failed.append(v)
     return task_report("filter", f"filter-{views[0]}", started, clock, computed=tuple(computed),
-                       skipped=tuple(skipped), failed=tuple(failed), num_points=points)
+                       skipped=tuple(skipped), failed=tuple(failed), num_points=points,
+                       filtered=tuple(summaries))
 
 
 def verify(run: PlanContext) -> list[Task]:

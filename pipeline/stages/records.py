@@ -58,6 +58,10 @@ class TaskReport:
     its start (worker clock, epoch seconds), ``worker`` "host:pid", ``peak_rss_mb`` the peak
     resident memory of the worker process so far, ``model_loads`` how many estimators that
     process has built, ``num_points`` the points the task wrote (filter, fuse, merge).
+    ``filtered`` (filter): per computed view ``(view, u0, v0, u1, v1, num_points,
+    median_depth)``, the ground bounds and point count it wrote to the store and its marker's
+    median depth (NaN for none), so that the tile plan of the same run reads none of them
+    (``PlanContext.filtered``); not logged to ``tasks.jsonl``.
     """
 
     stage: str
@@ -71,6 +75,7 @@ class TaskReport:
     peak_rss_mb: float = 0.0
     model_loads: int = 0
     num_points: int = 0
+    filtered: tuple = ()
 
 
 @dataclass(frozen=True)
@@ -93,7 +98,9 @@ class PlanContext:
     """What a stage's ``plan`` and ``verify`` hooks see (driver side): the run's store, scene
     and task context, a fresh task-key ``token`` per graph, whether a stage has computed a key
     in this run so far (``computed_anything``, read by the report), and the tasks planned
-    before it into the same graph (``batch``: a filter task waits for its views' infer)."""
+    before it into the same graph (``batch``: a filter task waits for its views' infer), and
+    what the filter tasks of this run reported of their views (``filtered``: {view: (u0, v0,
+    u1, v1, num_points, median_depth)}, ``TaskReport.filtered``)."""
 
     store: RunStore
     scene: object
@@ -101,6 +108,7 @@ class PlanContext:
     token: str = ""
     computed_anything: bool = False
     batch: list = field(default_factory=list)
+    filtered: dict = field(default_factory=dict)
     _done_times: dict = field(default_factory=dict, repr=False)
 
     def done_times(self, stage: str) -> dict:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -36,27 +37,82 @@ def plan(run: PlanContext) -> list[Task]:
             return []
         log.info("the tile plan does not match the filtered views: tiling again")
         store.forget("tile", "run")
-    return [Task(task_key("tile", "run", run.token), "tile", ("run",), task, (run.ctx,))]
+    return [Task(task_key("tile", "run", run.token), "tile", ("run",), task,
+                 (run.ctx, FilteredViews.of(run.filtered)))]
 
 
-def _view_depths(store, scene, views) -> list[float | None]:
-    """Per view, the median kept depth its filter marker holds (the middle of the depth range
-    for views filtered by an older d2hc; None without either)."""
+@dataclass(frozen=True)
+class FilteredViews:
+    """What the filter tasks of this run reported of their views (the numbers they wrote to
+    the store and their markers): the tile plan reads only the other views' (at 10,000 views,
+    20,000 chunk files and 1.3 s of the tile task, and 10,000 markers with the DSM on).
+
+    ``views`` (N,) int64 ascending; ``bounds`` (N, 4) float64 ground u0 v0 u1 v1 (NaN: no
+    point); ``counts`` (N,) int64 points; ``median_depths`` (N,) float64 (NaN: none kept).
+    """
+
+    views: np.ndarray
+    bounds: np.ndarray
+    counts: np.ndarray
+    median_depths: np.ndarray
+
+    @classmethod
+    def of(cls, filtered: dict) -> FilteredViews:
+        """From ``PlanContext.filtered`` ({view: (u0, v0, u1, v1, num_points, median_depth)})."""
+        views = np.array(sorted(filtered), dtype=np.int64)
+        rows = np.array([filtered[v] for v in views.tolist()], dtype=np.float64).reshape(-1, 6)
+        return cls(views, rows[:, :4], rows[:, 4].astype(np.int64), rows[:, 5])
+
+    def _index(self, views: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(where each of ``views`` is in ``self.views``, whether it is there)."""
+        if not len(self.views):
+            return np.zeros(len(views), np.int64), np.zeros(len(views), bool)
+        at = np.minimum(np.searchsorted(self.views, views), len(self.views) - 1)
+        return at, self.views[at] == views
+
+    def bounds_and_counts(self, store, views: list[int]) -> tuple[np.ndarray, np.ndarray]:
+        """(len(views), 4) ground bounds and (len(views),) point counts of ``views``: those
+        known here, the others read from ``store`` (one read per array)."""
+        views = np.asarray(views, dtype=np.int64)
+        at, known = self._index(views)
+        bounds = np.empty((len(views), 4))
+        counts = np.empty(len(views), dtype=np.int64)
+        bounds[known], counts[known] = self.bounds[at[known]], self.counts[at[known]]
+        others = views[~known].tolist()
+        if others:
+            bounds[~known] = store.read_views("ground_bounds", others).reshape(-1, 4)
+            counts[~known] = store.read_views("num_points", others).astype(np.int64).reshape(-1)
+        return bounds, counts
+
+    def median_depth(self, store, view: int) -> float | None:
+        """View ``view``'s median kept depth: known here, else from its filter marker (None
+        for none there)."""
+        at, known = self._index(np.array([view], dtype=np.int64))
+        if known[0]:
+            depth = float(self.median_depths[at[0]])
+            return None if np.isnan(depth) else depth
+        return (store.done_record("filter", view) or {}).get("median_depth")
+
+
+def _view_depths(store, scene, views, filtered: FilteredViews) -> list[float | None]:
+    """Per view, its median kept depth (``FilteredViews.median_depth``; the middle of the depth
+    range for views filtered by an older d2hc; None without either)."""
     depths = []
     for v in views:
         view = scene.views[v]
-        depth = (store.done_record("filter", v) or {}).get("median_depth")
+        depth = filtered.median_depth(store, v)
         if depth is None and view.depth_min and view.depth_max:
             depth = 0.5 * (view.depth_min + view.depth_max)
         depths.append(depth)
     return depths
 
 
-def make_tile_plan(ctx: RunContext, store) -> TilePlan:
-    """The tile plan of the views the filter stage holds (their bounds and point counts)."""
+def make_tile_plan(ctx: RunContext, store, filtered: FilteredViews | None = None) -> TilePlan:
+    """The tile plan of the views the filter stage holds (their bounds, point counts and, with
+    the DSM, median depths: ``filtered``'s, the others' read from the store)."""
     views = store.done_keys("filter")
-    bounds = store.read_views("ground_bounds", views).reshape(-1, 4)     # one read each
-    counts = store.read_views("num_points", views).astype(np.int64).reshape(-1)
+    filtered = filtered or FilteredViews.of({})
+    bounds, counts = filtered.bounds_and_counts(store, views)
     # views whose filter kept no point have no bounds (NaN): they shape no tile
     with_points = (counts > 0) & np.isfinite(bounds).all(axis=1)
     if not with_points.any():
@@ -66,7 +122,7 @@ def make_tile_plan(ctx: RunContext, store) -> TilePlan:
     if ctx.config.dsm.enabled:
         scene = worker_scene(ctx)
         shaping = [views[i] for i in kept]
-        gsd = median_gsd_m(_view_depths(store, scene, shaping),
+        gsd = median_gsd_m(_view_depths(store, scene, shaping, filtered),
                            [scene.views[v].K for v in shaping])
         dsm = ctx.config.dsm
         cell = raster_cell_m(dsm.cell_m, dsm.gsd_multiple, gsd)
@@ -83,13 +139,14 @@ def make_tile_plan(ctx: RunContext, store) -> TilePlan:
                     gsd)
 
 
-def task(ctx: RunContext, *after) -> TaskReport:
-    """Write ``OUT/tiles.json`` and drop the tile files and raster blocks of an earlier plan."""
+def task(ctx: RunContext, filtered: FilteredViews | None, *after) -> TaskReport:
+    """Write ``OUT/tiles.json`` (``filtered``'s views as given, the others read) and
+    drop the tile files and raster blocks of an earlier plan."""
     started, clock = time.time(), time.perf_counter()
     store = ctx.store()
     if store.is_done("tile", "run"):
         return task_report("tile", "tile", started, clock, skipped=("run",))
-    tile_plan = make_tile_plan(ctx, store)
+    tile_plan = make_tile_plan(ctx, store, filtered)
     write_tile_plan(ctx.out, tile_plan)
     keep = {f"{t.id}.ply" for t in tile_plan.tiles}
     location = run_location(ctx.out)

@@ -13,7 +13,8 @@ import pytest
 from pipeline.io.ply import read_ply
 from pipeline.io.ply_merge import read_ply_header
 from pipeline.run_folder import read_tile_plan, tile_path
-from pipeline.runner import run_pipeline
+from pipeline.runner import prepare_run, run_pipeline
+from pipeline.stages.tile import FilteredViews, make_tile_plan
 from run_helpers import run_config
 
 SYNC = "cluster.scheduler_address=synchronous"
@@ -65,6 +66,23 @@ def test_tiled_voxel_averaging_equals_untiled(reference_run, retiled_copy, run_s
     frame = read_tile_plan(out).grid.frame
     cells = np.floor(frame.to_ground(tiled.points) / voxel)
     assert len(np.unique(cells, axis=0)) == len(tiled)        # one point per voxel
+
+
+def test_the_tile_plan_from_the_filter_reports_is_the_one_the_store_gives(reference_run,
+                                                                          retiled_copy):
+    """The reference run planned its tiles from what its filter tasks reported (bounds, counts,
+    median depths for the DSM's cell); read back from the store, wholly or for half the views
+    (a resumed run's mix), they give the same plan."""
+    out, _ = retiled_copy
+    run = prepare_run(json.loads((out / "run.json").read_text())["scene"], out, run_config())
+    reported = read_tile_plan(reference_run[0])
+    assert reported.raster is not None and reported.gsd_m > 0   # the DSM's median depths used
+    store = run.store
+    half = store.done_keys("filter")[1::2]
+    known = {v: (*store.read("ground_bounds", v).tolist(), int(store.read("num_points", v)),
+                 store.done_record("filter", v)["median_depth"]) for v in half}
+    for filtered in (None, FilteredViews.of(known)):
+        assert make_tile_plan(run.ctx, store, filtered).to_dict() == reported.to_dict()
 
 
 def test_tile_size_from_target_points(retiled_copy):
