@@ -17,6 +17,7 @@ DEPTH_NUM defaulting to 192 (MVSNet's DTU setting) when absent.
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -98,7 +99,12 @@ def read_cam_file(path: str | os.PathLike) -> MVSNetCam:
 def _canonical_numbers(path: Path) -> list[float] | None:
     """The 16 extrinsic, 9 intrinsic and 2-4 depth numbers of a cam file laid out as
     ``write_cam_file`` writes it (keywords on lines 1 and 7, the depth line 12), else None."""
-    lines = path.read_text().splitlines()
+    with open(path, "rb") as f:
+        data = f.read()
+    try:
+        lines = data.decode().splitlines()
+    except UnicodeDecodeError:
+        return None
     if len(lines) < 12 or lines[0].strip().lower() != "extrinsic" or \
             lines[6].strip().lower() != "intrinsic" or lines[5].strip() or lines[10].strip():
         return None
@@ -229,11 +235,11 @@ def _check_pair_entry(path: Path, ref: int, pairs: list[tuple[int, float]], earl
     if ref in sources:
         raise ValueError(f"{path}: the entry of view {ref} lists view {ref} itself as a source; "
                          "expected other views")
-    twice = sorted({s for s in sources if sources.count(s) > 1})
-    if twice:
+    if len(set(sources)) != len(sources):
+        twice = sorted({s for s in sources if sources.count(s) > 1})
         raise ValueError(f"{path}: the entry of view {ref} lists source view {twice[0]} twice; "
                          "expected each source once")
-    if not all(np.isfinite([score for _, score in pairs])):
+    if not all(math.isfinite(score) for _, score in pairs):
         raise ValueError(f"{path}: the entry of view {ref} has a non-finite score")
 
 

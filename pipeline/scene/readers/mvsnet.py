@@ -15,6 +15,7 @@ image stems and are mapped to indices into ``Scene.views``. An optional ``view_n
 from __future__ import annotations
 
 import json
+import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -53,29 +54,33 @@ BLENDEDMVS = MVSNetLayout("blendedmvs", "blended_images", "cams", ("cams/pair.tx
 
 
 def _image_files(root: Path, layout: MVSNetLayout) -> dict[int, Path]:
-    """{integer id: image path}; ValueError on a non-integer stem or a duplicated id."""
+    """{integer id: image path}, in name order; ValueError on a non-integer stem or a duplicated
+    id. One ``os.scandir`` (names compared as strings, as sorted paths of one folder are)."""
+    folder = root / layout.image_dir
+    with os.scandir(folder) as entries:
+        found = sorted((e.name, e) for e in entries
+                       if e.name.lower().endswith(IMAGE_SUFFIXES) and not e.name.startswith("."))
     out: dict[int, Path] = {}
-    for path in sorted((root / layout.image_dir).iterdir()):
-        if path.suffix.lower() not in IMAGE_SUFFIXES or not path.is_file():
+    for name, entry in found:   # hidden: a temporary a killed writer left (io.atomic)
+        stem = name[:name.rindex(".")]
+        if (layout.ignore_suffix and stem.endswith(layout.ignore_suffix)) or not entry.is_file():
             continue
-        if path.name.startswith("."):  # hidden: a temporary a killed writer left (io.atomic)
-            continue
-        if layout.ignore_suffix and path.stem.endswith(layout.ignore_suffix):
-            continue
-        if not path.stem.isdigit():
-            raise ValueError(f"{path}: {layout.name} images are named by integer id "
-                             f"(like 00000012{path.suffix}), got stem {path.stem!r}")
-        view_id = int(path.stem)
+        if not stem.isdigit():
+            raise ValueError(f"{entry.path}: {layout.name} images are named by integer id "
+                             f"(like 00000012{name[len(stem):]}), got stem {stem!r}")
+        view_id = int(stem)
         if view_id in out:
-            raise ValueError(f"{path}: id {view_id} is used by two images (also {out[view_id]})")
-        out[view_id] = path
+            raise ValueError(f"{entry.path}: id {view_id} is used by two images (also "
+                             f"{out[view_id]})")
+        out[view_id] = Path(entry.path)
     if not out:
-        raise ValueError(f"{root / layout.image_dir}: no images ({', '.join(IMAGE_SUFFIXES)})")
+        raise ValueError(f"{folder}: no images ({', '.join(IMAGE_SUFFIXES)})")
     return out
 
 
 def _cam_files(cam_dir: Path) -> dict[int, Path]:
-    return {int(m.group(1)): p for p in cam_dir.iterdir() if (m := _CAM_RE.match(p.name))}
+    with os.scandir(cam_dir) as entries:
+        return {int(m.group(1)): Path(e.path) for e in entries if (m := _CAM_RE.match(e.name))}
 
 
 def _view_names(root: Path, ids: list[int], images: dict[int, Path]) -> dict[int, str]:
