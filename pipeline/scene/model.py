@@ -182,7 +182,8 @@ class Scene:
         """
         if not self.views:
             return self
-        centroid = np.mean([v.center_world for v in self.views], axis=0)
+        cams = np.stack([v.cam_from_world for v in self.views])      # centres -R^T t, at once
+        centroid = -np.einsum("vji,vj->vi", cams[:, :3, :3], cams[:, :3, 3]).mean(axis=0)
         if np.abs(centroid).max() <= max_abs_m:
             return self
         shift = np.round(centroid / 1000.0) * 1000.0

@@ -80,7 +80,11 @@ def plan_transform(source_size: tuple[int, int], max_size: MaxSize = None,
 
 
 def fit_view(view: View, max_size: MaxSize = None, multiple: int = 4) -> View:
-    """``view`` re-planned from its file image: new size, K and transform (None if identity)."""
+    """``view`` re-planned from its file image: new size, K and transform (None if identity);
+    ``view`` itself when it is read as stored and stays so (most views of most scenes)."""
+    if view.transform is None and plan_transform((view.width, view.height), max_size,
+                                                 multiple).is_identity:
+        return view
     K_source, source_size = source_camera(view)
     transform = plan_transform(source_size, max_size, multiple)
     K = view_from_source(transform) @ K_source
