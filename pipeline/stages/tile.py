@@ -5,6 +5,8 @@ Key: "run". With the DSM on, the tile edges lie on the raster's cell edges and t
 the raster (its cell: ``dsm.cell_m`` or ``dsm.gsd_multiple`` x the views' median ground sample
 distance). Fingerprint ``config/tile``: tile, and dsm.enabled, dsm.cell_m, dsm.gsd_multiple.
 The plan is made of the views the filter holds: when they change, the stage is done again.
+Their bounds, counts and median depths come from what this run's filter tasks reported
+(``FilteredViews``); only views filtered in an earlier run are read from the store.
 """
 
 from __future__ import annotations
