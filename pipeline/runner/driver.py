@@ -300,7 +300,7 @@ class _Phases:
         self.run, self.client, self.progress = run, client, progress
         self.reports: list[TaskReport] = []
         self.stats: dict[str, dict] = {}
-        self.filtered: dict[int, tuple] = {}
+        self.filtered: list[tuple] = []
         """``PlanContext.filtered``: what this run's filter tasks reported of their views."""
         self.started = time.time()
         self.task_log = _TaskLog(run_location(run.ctx.out))
@@ -357,8 +357,7 @@ class _Phases:
             entry["computed"] += len(outcome.report.computed)
             entry["skipped"] += len(outcome.report.skipped)
             entry["task_s"] += outcome.report.seconds
-            self.filtered.update((int(row[0]), tuple(row[1:]))
-                                 for row in outcome.report.filtered)
+            self.filtered.extend(outcome.report.filtered)
             return
         error = outcome.error
         if is_disk_error(error):

@@ -99,8 +99,8 @@ class PlanContext:
     and task context, a fresh task-key ``token`` per graph, whether a stage has computed a key
     in this run so far (``computed_anything``, read by the report), and the tasks planned
     before it into the same graph (``batch``: a filter task waits for its views' infer), and
-    what the filter tasks of this run reported of their views (``filtered``: {view: (u0, v0,
-    u1, v1, num_points, median_depth)}, ``TaskReport.filtered``)."""
+    what the filter tasks of this run reported of their views (``filtered``: the rows of their
+    ``TaskReport.filtered``, in the order they finished)."""
 
     store: RunStore
     scene: object
@@ -108,7 +108,7 @@ class PlanContext:
     token: str = ""
     computed_anything: bool = False
     batch: list = field(default_factory=list)
-    filtered: dict = field(default_factory=dict)
+    filtered: list = field(default_factory=list)
     _done_times: dict = field(default_factory=dict, repr=False)
 
     def done_times(self, stage: str) -> dict:

@@ -59,11 +59,16 @@ class FilteredViews:
     median_depths: np.ndarray
 
     @classmethod
-    def of(cls, filtered: dict) -> FilteredViews:
-        """From ``PlanContext.filtered`` ({view: (u0, v0, u1, v1, num_points, median_depth)})."""
-        views = np.array(sorted(filtered), dtype=np.int64)
-        rows = np.array([filtered[v] for v in views.tolist()], dtype=np.float64).reshape(-1, 6)
-        return cls(views, rows[:, :4], rows[:, 4].astype(np.int64), rows[:, 5])
+    def of(cls, rows) -> FilteredViews:
+        """From ``PlanContext.filtered`` (rows ``(view, u0, v0, u1, v1, num_points,
+        median_depth)``); a view reported twice keeps its last row."""
+        table = np.array(rows, dtype=np.float64).reshape(-1, 7)
+        views = table[:, 0].astype(np.int64)
+        order = np.argsort(views, kind="stable")
+        views, table = views[order], table[order]
+        last = np.append(views[1:] != views[:-1], True) if len(views) else np.zeros(0, bool)
+        views, table = views[last], table[last]
+        return cls(views, table[:, 1:5], table[:, 5].astype(np.int64), table[:, 6])
 
     def _index(self, views: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(where each of ``views`` is in ``self.views``, whether it is there)."""
@@ -113,7 +118,7 @@ def make_tile_plan(ctx: RunContext, store, filtered: FilteredViews | None = None
     """The tile plan of the views the filter stage holds (their bounds, point counts and, with
     the DSM, median depths: ``filtered``'s, the others' read from the store)."""
     views = store.done_keys("filter")
-    filtered = filtered or FilteredViews.of({})
+    filtered = filtered or FilteredViews.of([])
     bounds, counts = filtered.bounds_and_counts(store, views)
     # views whose filter kept no point have no bounds (NaN): they shape no tile
     with_points = (counts > 0) & np.isfinite(bounds).all(axis=1)

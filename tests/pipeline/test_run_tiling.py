@@ -72,16 +72,18 @@ def test_the_tile_plan_from_the_filter_reports_is_the_one_the_store_gives(refere
                                                                           retiled_copy):
     """The reference run planned its tiles from what its filter tasks reported (bounds, counts,
     median depths for the DSM's cell); read back from the store, wholly or for half the views
-    (a resumed run's mix), they give the same plan."""
+    (a resumed run's mix; a view reported twice keeps its last report), they give the same
+    plan."""
     out, _ = retiled_copy
     run = prepare_run(json.loads((out / "run.json").read_text())["scene"], out, run_config())
     reported = read_tile_plan(reference_run[0])
     assert reported.raster is not None and reported.gsd_m > 0   # the DSM's median depths used
     store = run.store
     half = store.done_keys("filter")[1::2]
-    known = {v: (*store.read("ground_bounds", v).tolist(), int(store.read("num_points", v)),
-                 store.done_record("filter", v)["median_depth"]) for v in half}
-    for filtered in (None, FilteredViews.of(known)):
+    known = [(v, *store.read("ground_bounds", v).tolist(), int(store.read("num_points", v)),
+              store.done_record("filter", v)["median_depth"] or float("nan")) for v in half]
+    stale = [(v, *(10 * np.asarray(row[1:5])).tolist(), 1, 1.0) for v, *row in known]
+    for filtered in (None, FilteredViews.of(known), FilteredViews.of(stale + known)):
         assert make_tile_plan(run.ctx, store, filtered).to_dict() == reported.to_dict()
 
 
