@@ -194,7 +194,8 @@ def test_a_preloaded_worker_has_torch_and_the_stages_before_any_run(tmp_path):
     import torch and the stages when they start, not in the first seconds of a run."""
     from distributed import Client
 
-    modules = ("torch", "pipeline.stages.registry", "pipeline.stages.infer", "pipeline.report")
+    modules = ("torch", "pipeline.stages.registry", "pipeline.stages.infer", "pipeline.report",
+               "pipeline.scene.readers", "pipeline.io.las")
     for preload in ((), ("--preload", "pipeline.worker_preload")):
         folder = tmp_path / ("preloaded" if preload else "plain")
         folder.mkdir()
