@@ -36,13 +36,19 @@ def _float_text(x: float) -> str:
         return "nan"
     if math.isinf(x):
         return "inf" if x > 0 else "-inf"
-    return f"{x + 0.0:.{_SIGNIFICANT_DIGITS - 1}e}"  # + 0.0 turns -0.0 into 0.0
+    return _finite_texts([x])[0]
+
+
+def _finite_texts(values: list[float]) -> list[str]:
+    """``_float_text`` of each of ``values``, all finite: its format in one comprehension (a
+    quarter faster than a call per number)."""
+    return [f"{x + 0.0:.{_SIGNIFICANT_DIGITS - 1}e}" for x in values]  # + 0.0: -0.0 is 0.0
 
 
 def _floats_text(values) -> str:
     flat = np.asarray(values, dtype=np.float64).reshape(-1)
-    if np.isfinite(flat).all():   # _float_text's format inline: a quarter faster
-        return ",".join([f"{x + 0.0:.{_SIGNIFICANT_DIGITS - 1}e}" for x in flat.tolist()])
+    if np.isfinite(flat).all():
+        return ",".join(_finite_texts(flat.tolist()))
     return ",".join(_float_text(v) for v in flat)
 
 
@@ -57,8 +63,8 @@ def _camera_texts(scene: Scene) -> list[tuple[str, str]]:
                                   len(scene.views), -1)], axis=1).astype(np.float64)
     if not np.isfinite(numbers).all():
         return [(_floats_text(v.K), _floats_text(v.cam_from_world)) for v in scene.views]
-    texts = [f"{x + 0.0:.{_SIGNIFICANT_DIGITS - 1}e}" for x in numbers.reshape(-1).tolist()]
-    width = numbers.shape[1]
+    texts = _finite_texts(numbers.reshape(-1).tolist())
+    width = numbers.shape[1]       # the 9 numbers of K, then the 16 of cam_from_world
     return [(",".join(texts[i:i + 9]), ",".join(texts[i + 9:i + width]))
             for i in range(0, len(texts), width)]
 

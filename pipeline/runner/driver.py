@@ -29,7 +29,7 @@ import shutil
 import socket
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -311,8 +311,9 @@ class _Phases:
         finishes (``d2hc status`` takes the stages' rates from them while they run; the
         report's timeline)."""
         if outcome.report is not None:
-            line = asdict(outcome.report)
-            del line["filtered"]    # the store holds them; the log keeps a short line a task
+            report = outcome.report   # its filtered rows are in the store: a short line
+            line = {f.name: getattr(report, f.name) for f in fields(report)
+                    if f.name != "filtered"}
             self.task_log.add(json.dumps({**line, "run_started_unix": self.started}))
 
     @property

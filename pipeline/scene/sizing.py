@@ -82,11 +82,10 @@ def plan_transform(source_size: tuple[int, int], max_size: MaxSize = None,
 def fit_view(view: View, max_size: MaxSize = None, multiple: int = 4) -> View:
     """``view`` re-planned from its file image: new size, K and transform (None if identity);
     ``view`` itself when it is read as stored and stays so (most views of most scenes)."""
-    if view.transform is None and plan_transform((view.width, view.height), max_size,
-                                                 multiple).is_identity:
+    transform = plan_transform(_source_size(view), max_size, multiple)
+    if view.transform is None and transform.is_identity:
         return view
-    K_source, source_size = source_camera(view)
-    transform = plan_transform(source_size, max_size, multiple)
+    K_source, _ = source_camera(view)
     K = view_from_source(transform) @ K_source
     return view.with_(width=transform.size[0], height=transform.size[1], K=K,
                       transform=None if transform.is_identity else transform)

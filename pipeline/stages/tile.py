@@ -91,23 +91,26 @@ class FilteredViews:
             counts[~known] = store.read_views("num_points", others).astype(np.int64).reshape(-1)
         return bounds, counts
 
-    def median_depth(self, store, view: int) -> float | None:
-        """View ``view``'s median kept depth: known here, else from its filter marker (None
-        for none there)."""
-        at, known = self._index(np.array([view], dtype=np.int64))
-        if known[0]:
-            depth = float(self.median_depths[at[0]])
-            return None if np.isnan(depth) else depth
-        return (store.done_record("filter", view) or {}).get("median_depth")
+    def median_depths_of(self, store, views: list[int]) -> list[float | None]:
+        """The median kept depth of each of ``views``: known here, else from its filter marker
+        (None for none kept)."""
+        at, known = self._index(np.asarray(views, dtype=np.int64))
+        depths = []
+        for v, i, hit in zip(views, at.tolist(), known.tolist()):
+            if hit:
+                depth = float(self.median_depths[i])
+                depths.append(None if np.isnan(depth) else depth)
+            else:
+                depths.append((store.done_record("filter", v) or {}).get("median_depth"))
+        return depths
 
 
 def _view_depths(store, scene, views, filtered: FilteredViews) -> list[float | None]:
-    """Per view, its median kept depth (``FilteredViews.median_depth``; the middle of the depth
-    range for views filtered by an older d2hc; None without either)."""
+    """Per view, its median kept depth (``FilteredViews.median_depths_of``; the middle of the
+    depth range for views filtered by an older d2hc; None without either)."""
     depths = []
-    for v in views:
+    for v, depth in zip(views, filtered.median_depths_of(store, views)):
         view = scene.views[v]
-        depth = filtered.median_depth(store, v)
         if depth is None and view.depth_min and view.depth_max:
             depth = 0.5 * (view.depth_min + view.depth_max)
         depths.append(depth)
